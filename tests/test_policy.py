@@ -1,0 +1,66 @@
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import DoubleToFloat, GymEnv, InitTracker, StepCounter, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_dmwm.modules.actor_critic import make_actor
+from torchrl_dmwm.modules.policy import make_policy
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+SIZES = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=16)
+
+
+def make_setup(max_steps=5, exploration_noise=0.3):
+    env = TransformedEnv(GymEnv("Pendulum-v1"), DoubleToFloat())
+    env.append_transform(InitTracker())
+    env.append_transform(StepCounter(max_steps))
+    wm = DMWMWorldModel.from_env(env, **SIZES)
+    actor = make_actor(env.action_spec, state_dim=4, belief_dim=16, num_cells=16)
+    policy = make_policy(wm, actor, env.action_spec, exploration_noise=exploration_noise)
+    env.append_transform(policy.make_tensordict_primer())
+    return env, wm, policy
+
+
+class TestPolicy:
+    def test_collector_two_episodes_resets_recurrent_state(self):
+        env, wm, policy = make_setup(max_steps=5)
+        collector = Collector(env, policy, frames_per_batch=10, total_frames=10)
+        data = next(iter(collector))
+        collector.shutdown()
+        is_init = data["is_init"].squeeze(-1)
+        assert is_init.tolist() == [True, False, False, False, False] * 2
+        belief = data["belief"]
+        # zero belief at each episode start, non-zero inside an episode
+        assert (belief[is_init] == 0).all()
+        assert (belief[~is_init].abs().sum(-1) > 0).all()
+        # the carried belief is the policy's next belief inside an episode
+        torch.testing.assert_close(data["next", "belief"][:4], belief[1:5])
+        # the next belief is computed from the action actually executed (noise included)
+        with torch.no_grad():
+            expected = wm.prior(data["state"], data["belief"], data["action"])[3]
+        torch.testing.assert_close(data["next", "belief"], expected)
+        # nothing heavy is stored
+        assert "encoded_latents" not in data.keys()
+        assert data["action"].abs().max() <= 2.0  # Pendulum bounds
+
+    def test_noise_only_when_exploring_and_actions_clipped(self):
+        env, _, policy = make_setup(exploration_noise=10.0)
+        td = env.reset()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            a1 = policy(td.clone())["action"]
+            a2 = policy(td.clone())["action"]
+        torch.testing.assert_close(a1, a2)
+        with set_exploration_type(ExplorationType.RANDOM):
+            noisy = torch.stack([policy(td.clone())["action"] for _ in range(20)])
+        assert noisy.std() > 0.5
+        assert noisy.abs().max() <= 2.0  # projected onto the action spec
+        assert (noisy.abs() == 2.0).any()
+
+    def test_action_spec_mismatch_raises(self):
+        env, wm, _ = make_setup()
+        actor = make_actor(env.action_spec, state_dim=4, belief_dim=16, num_cells=16)
+        from torchrl.data import Bounded
+
+        with pytest.raises(ValueError, match="action spec has 3 dims"):
+            make_policy(wm, actor, Bounded(-1.0, 1.0, (3,)))

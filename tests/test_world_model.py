@@ -1,0 +1,260 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded
+from torchrl.modules import RSSMRollout
+
+from torchrl_dmwm.modules.actor_critic import make_actor, make_value
+from torchrl_dmwm.modules.observation import postprocess_pixels, preprocess_pixels
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+SIZES = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=32)
+
+
+def vector_batch(batch=3, steps=6, obs_dim=5, action_dim=2):
+    return TensorDict(
+        {
+            "action": torch.rand(batch, steps, action_dim) * 2 - 1,
+            "is_init": torch.zeros(batch, steps, 1, dtype=torch.bool),
+            ("next", "observation"): torch.randn(batch, steps, obs_dim),
+            ("next", "reward"): torch.randn(batch, steps, 1),
+        },
+        [batch, steps],
+    )
+
+
+def pixel_batch(batch=2, steps=3, action_dim=2):
+    return TensorDict(
+        {
+            "action": torch.rand(batch, steps, action_dim) * 2 - 1,
+            ("next", "pixels"): torch.randint(0, 256, (batch, steps, 3, 64, 64), dtype=torch.uint8),
+            ("next", "reward"): torch.randn(batch, steps, 1),
+        },
+        [batch, steps],
+    )
+
+
+def simple_loss(wm, td):
+    obs = wm.obs_key
+    out = wm(td.copy())
+    reco = (out["next", f"reco_{obs}"] - out["next", f"{obs}_target"]).pow(2).mean()
+    kl = torch.distributions.kl_divergence(
+        torch.distributions.Normal(out["next", "posterior_mean"], out["next", "posterior_std"]),
+        torch.distributions.Normal(out["next", "prior_mean"], out["next", "prior_std"]),
+    ).mean()
+    reward = (out["next", "reward"] - td["next", "reward"]).pow(2).mean()
+    loss = reco + kl + reward
+    if "continue_logits" in out["next"].keys():
+        loss = loss + out["next", "continue_logits"].pow(2).mean()
+    return loss
+
+
+class TestWorldModel:
+    def test_vector_keys_and_shapes(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        out = wm(vector_batch())
+        shapes = {
+            ("next", "prior_mean"): 4,
+            ("next", "prior_std"): 4,
+            ("next", "posterior_mean"): 4,
+            ("next", "posterior_std"): 4,
+            ("next", "state"): 4,
+            ("next", "belief"): 16,
+            ("next", "features"): 20,
+            ("next", "encoded_latents"): 32,
+            ("next", "reco_observation"): 5,
+            ("next", "reward"): 1,
+        }
+        for key, dim in shapes.items():
+            assert out[key].shape == (3, 6, dim), key
+        torch.testing.assert_close(
+            out["next", "features"],
+            torch.cat([out["next", "belief"], out["next", "state"]], -1),
+        )
+        assert (out["next", "prior_std"] >= 0.1).all()
+        assert (out["next", "posterior_std"] >= 0.1).all()
+
+    @pytest.mark.pixels
+    def test_pixel_keys_shapes_and_paper_sizes(self):
+        wm = DMWMWorldModel((3, 64, 64), 2)
+        out = wm(pixel_batch())
+        assert out["next", "encoded_latents"].shape == (2, 3, 1024)
+        assert out["next", "features"].shape == (2, 3, 230)
+        assert out["next", "reco_pixels"].shape == (2, 3, 3, 64, 64)
+        target = out["next", "pixels_target"]
+        assert target.dtype == torch.float32
+        assert target.min() >= -0.5 and target.max() < 0.5
+
+    def test_from_env_reads_specs(self):
+        from torchrl.envs import GymEnv
+
+        env = GymEnv("Pendulum-v1")
+        wm = DMWMWorldModel.from_env(env, **SIZES)
+        assert wm.obs_key == "observation"
+        assert wm.obs_shape == (3,)
+        assert wm.action_dim == 1
+
+    @pytest.mark.parametrize("pixels", [False, True])
+    def test_gradients_reach_every_parameter(self, pixels):
+        if pixels:
+            wm = DMWMWorldModel(
+                (3, 64, 64),
+                2,
+                cnn_channels=4,
+                embedding_dim=128,
+                belief_dim=16,
+                state_dim=4,
+                hidden_dim=16,
+                continuation=True,
+            )
+            td = pixel_batch(steps=2)
+        else:
+            wm = DMWMWorldModel((5,), 2, **SIZES, continuation=True)
+            td = vector_batch()
+        simple_loss(wm, td).backward()
+        for name, param in wm.named_parameters():
+            assert param.grad is not None, name
+            assert param.grad.abs().sum() > 0, name
+
+    def test_rollout_matches_torchrl_rssm_rollout(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES, start="stored")
+        td = vector_batch(batch=4, steps=7)
+        td["state"] = torch.randn(4, 7, 4)
+        td["belief"] = torch.randn(4, 7, 16)
+        encoder = wm[0][0]
+        encoder(td)
+        reference = RSSMRollout(
+            TensorDictModule(
+                wm.prior,
+                in_keys=["state", "belief", "action"],
+                out_keys=[("next", "prior_mean"), ("next", "prior_std"), "_", ("next", "belief")],
+            ),
+            TensorDictModule(
+                wm.posterior,
+                in_keys=[("next", "belief"), ("next", "encoded_latents")],
+                out_keys=[
+                    ("next", "posterior_mean"),
+                    ("next", "posterior_std"),
+                    ("next", "state"),
+                ],
+            ),
+        )
+        torch.manual_seed(3)
+        expected = reference(td.clone())
+        torch.manual_seed(3)
+        ours = wm[0][1](td.clone())
+        for key in wm[0][1].out_keys:
+            torch.testing.assert_close(ours[key], expected[key], rtol=1e-5, atol=1e-6)
+
+    def test_is_init_resets_belief_and_state(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        td = vector_batch(batch=2, steps=6)
+        td["is_init"][0, 3] = True
+        torch.manual_seed(5)
+        out = wm(td.clone())
+        torch.manual_seed(5)
+        free = wm(td.clone().set("is_init", torch.zeros_like(td["is_init"])))
+        # before the boundary the two rollouts agree (deterministic parts)
+        torch.testing.assert_close(
+            out["next", "prior_mean"][:, :3], free["next", "prior_mean"][:, :3]
+        )
+        # at the boundary the prior starts from zeros, whatever came before
+        zeros_state = torch.zeros(1, 4)
+        zeros_belief = torch.zeros(1, 16)
+        mean, std, _, belief = wm.prior(zeros_state, zeros_belief, td["action"][0:1, 3])
+        torch.testing.assert_close(out["next", "prior_mean"][0, 3], mean[0])
+        torch.testing.assert_close(out["next", "belief"][0, 3], belief[0])
+        assert not torch.allclose(free["next", "belief"][0, 3], belief[0])
+        # the other sequence is untouched (same noise draws)
+        torch.testing.assert_close(out["next", "belief"][1], free["next", "belief"][1])
+
+    def test_start_from_zeros_by_default(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        td = vector_batch(batch=2, steps=3)
+        td["state"] = torch.randn(2, 3, 4)
+        td["belief"] = torch.randn(2, 3, 16)
+        out = wm(td.clone())
+        _, _, _, belief = wm.prior(torch.zeros(2, 4), torch.zeros(2, 16), td["action"][:, 0])
+        torch.testing.assert_close(out["next", "belief"][:, 0], belief)
+
+    def test_same_seed_same_output(self):
+        torch.manual_seed(1)
+        wm_a = DMWMWorldModel((5,), 2, **SIZES)
+        torch.manual_seed(1)
+        wm_b = DMWMWorldModel((5,), 2, **SIZES)
+        td = vector_batch()
+        torch.manual_seed(2)
+        out_a = wm_a(td.clone())
+        torch.manual_seed(2)
+        out_b = wm_b(td.clone())
+        assert (out_a == out_b).all()
+        out_c = wm_a(td.clone())
+        assert not torch.equal(out_a["next", "state"], out_c["next", "state"])
+
+    def test_missing_key_and_wrong_shape_raise(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        td = vector_batch()
+        with pytest.raises(KeyError, match="'observation'"):
+            wm(td.exclude(("next", "observation")))
+        with pytest.raises(KeyError, match="action"):
+            wm(td.exclude("action"))
+        bad = td.clone()
+        bad["next", "observation"] = torch.randn(3, 6, 7)
+        with pytest.raises(ValueError, match=r"observation.*\(7,\).*expected \(5,\)"):
+            wm(bad)
+        bad = td.clone()
+        bad["action"] = torch.randn(3, 6, 3)
+        with pytest.raises(ValueError, match=r"'action'.*expected \(2,\)"):
+            wm(bad)
+        with pytest.raises(ValueError, match="belief_dim"):
+            DMWMWorldModel((5,), 2, belief_dim=8, hidden_dim=16)
+        with pytest.raises(ValueError, match="64x64"):
+            DMWMWorldModel((3, 32, 32), 2)
+
+    def test_prior_step(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        step = wm.prior_step(sample=False)
+        td = TensorDict(
+            {"state": torch.randn(7, 4), "belief": torch.randn(7, 16), "action": torch.rand(7, 2)},
+            [7],
+        )
+        mean, _, _, belief = wm.prior(td["state"], td["belief"], td["action"])
+        out = step(td.clone())
+        torch.testing.assert_close(out["state"], mean)
+        torch.testing.assert_close(out["belief"], belief)
+        nested = wm.prior_step(out_prefix=("next",))(td.clone())
+        torch.testing.assert_close(nested["next", "belief"], belief)
+
+
+class TestPixels:
+    def test_bit_depth_preprocessing(self):
+        pixels = torch.arange(256, dtype=torch.uint8).view(1, 1, 16, 16).expand(1, 3, 16, 16)
+        clean = preprocess_pixels(pixels, bit_depth=5, noise=False)
+        assert clean.min() == -0.5
+        assert clean.unique().numel() == 32
+        noisy = preprocess_pixels(pixels, bit_depth=5, noise=True)
+        assert ((noisy - clean) >= 0).all() and ((noisy - clean) < 1 / 32).all()
+        back = postprocess_pixels(noisy, bit_depth=5)
+        assert back.dtype == torch.uint8
+        assert torch.equal(back, (pixels // 8) * 8)
+        with pytest.raises(TypeError, match="uint8"):
+            preprocess_pixels(pixels.float())
+
+
+class TestActorCritic:
+    def test_actor_and_value(self):
+        spec = Bounded(-1.0, 1.0, (2,))
+        actor = make_actor(spec, state_dim=4, belief_dim=16, num_cells=16)
+        value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+        td = TensorDict({"state": torch.randn(9, 4), "belief": torch.randn(9, 16)}, [9])
+        out = value(actor(td))
+        assert out["action"].shape == (9, 2)
+        assert out["action"].abs().max() <= 1
+        assert out["state_value"].shape == (9, 1)
+        linears = [m for m in actor.modules() if isinstance(m, torch.nn.Linear)]
+        assert len(linears) == 5  # 4 hidden layers of Dreamer-v1 + output
+        with pytest.raises(TypeError, match="bounded"):
+            from torchrl.data import Unbounded
+
+            make_actor(Unbounded((2,)))

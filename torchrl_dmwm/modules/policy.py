@@ -1,0 +1,147 @@
+"""The acting policy on the real env: posterior filter, actor, exploration noise, next belief.
+
+At every env step the policy embeds the new observation, updates the posterior
+``q(z_t | h_t, o_t)`` from the belief carried over (which already holds the previous action),
+acts, adds Gaussian exploration noise (``ExplorationType.RANDOM`` only), projects the action
+onto the action spec, and computes the next belief ``h_{t+1} = f(h_t, z_t, a_t)`` from the
+action actually executed. The recurrent ``"state"`` / ``"belief"`` are declared with a
+``TensorDictPrimer`` (zeros), so TorchRL collectors reset them at every episode start.
+
+The stored root ``"state"`` / ``"belief"`` of step ``t`` are the posterior at ``o_t``: the layout
+TorchRL's Dreamer world model and ``DreamerActorLoss`` expect.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import TensorSpec, Unbounded
+from torchrl.envs import TensorDictPrimer
+from torchrl.envs.utils import ExplorationType, exploration_type
+from torchrl.modules import AdditiveGaussianModule
+
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+
+class _ActingEncoder(nn.Module):
+    """The world model's encoder without dequantisation noise, for one observation at a time."""
+
+    def __init__(self, encoder: nn.Module):
+        super().__init__()
+        self.encoder = encoder
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        training = self.encoder.training
+        self.encoder.train(False)
+        try:
+            embedding, _ = self.encoder(observation)
+        finally:
+            self.encoder.train(training)
+        return embedding
+
+
+class _PosteriorFilter(nn.Module):
+    """Posterior state: a sample when exploring, the mean under a deterministic exploration type."""
+
+    def __init__(self, posterior: nn.Module):
+        super().__init__()
+        self.posterior = posterior
+
+    def forward(self, belief: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        mean, _, sample = self.posterior(belief, embedding)
+        if exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MEAN):
+            return mean
+        return sample
+
+
+class _NextBelief(nn.Module):
+    """Belief after the executed action: ``h_{t+1} = f(h_t, z_t, a_t)`` (Eq. 1)."""
+
+    def __init__(self, prior: nn.Module):
+        super().__init__()
+        self.prior = prior
+
+    def forward(self, state, belief, action) -> torch.Tensor:
+        return self.prior(state, belief, action)[3]
+
+
+class DMWMPolicy(TensorDictSequential):
+    """Collector-ready policy: filter → actor → exploration noise → next belief.
+
+    Args:
+        world_model: the :class:`DMWMWorldModel` whose encoder, posterior and prior it shares.
+        actor: a TensorDict actor reading ``"state"`` / ``"belief"`` and writing ``"action"``
+            (e.g. :func:`~torchrl_dmwm.modules.make_actor`).
+        action_spec: the env's action spec (actions are projected onto it).
+        exploration_noise: std of the additive Gaussian noise (Table 3: 0.3); 0 disables it.
+    """
+
+    def __init__(
+        self,
+        world_model: DMWMWorldModel,
+        actor: TensorDictModule,
+        action_spec: TensorSpec,
+        *,
+        exploration_noise: float = 0.3,
+    ):
+        if action_spec.shape[-1] != world_model.action_dim:
+            raise ValueError(
+                f"action spec has {action_spec.shape[-1]} dims but the world model was built "
+                f"for {world_model.action_dim}."
+            )
+        modules = [
+            TensorDictModule(
+                _ActingEncoder(world_model.encoder),
+                in_keys=[world_model.obs_key],
+                out_keys=["encoded_latents"],
+            ),
+            TensorDictModule(
+                _PosteriorFilter(world_model.posterior),
+                in_keys=["belief", "encoded_latents"],
+                out_keys=["state"],
+            ),
+            actor,
+        ]
+        if exploration_noise > 0:
+            modules.append(
+                AdditiveGaussianModule(
+                    spec=action_spec,
+                    sigma_init=1.0,
+                    sigma_end=1.0,
+                    annealing_num_steps=1,
+                    std=exploration_noise,
+                )
+            )
+        modules.append(
+            TensorDictModule(
+                _NextBelief(world_model.prior),
+                in_keys=["state", "belief", "action"],
+                out_keys=[("next", "belief")],
+            )
+        )
+        # Keep only what a replay buffer needs; the embedding and the actor's loc/scale are dropped.
+        super().__init__(*modules, selected_out_keys=["state", "action", ("next", "belief")])
+        self.state_dim = world_model.state_dim
+        self.belief_dim = world_model.belief_dim
+        self.action_spec = action_spec
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """Zero-initialised ``"state"`` / ``"belief"``, reset by the env at episode start."""
+        return TensorDictPrimer(
+            state=Unbounded((self.state_dim,)),
+            belief=Unbounded((self.belief_dim,)),
+            default_value=0.0,
+            random=False,
+        )
+
+
+def make_policy(
+    world_model: DMWMWorldModel,
+    actor: TensorDictModule,
+    action_spec: TensorSpec,
+    *,
+    exploration_noise: float = 0.3,
+) -> DMWMPolicy:
+    """Build the acting policy; see :class:`DMWMPolicy`."""
+    return DMWMPolicy(world_model, actor, action_spec, exploration_noise=exploration_noise)
