@@ -38,10 +38,10 @@ class DMWMWorldModel(WorldModelWrapper):
     Reads ``"action"``, ``("next", obs_key)`` (``uint8`` ``[3, H, W]`` pixels or a float vector)
     and optionally ``"is_init"``; writes ``("next", "encoded_latents")``, the prior and posterior
     ``("next", "prior_mean" | "prior_std" | "posterior_mean" | "posterior_std")``,
-    ``("next", "state" | "belief" | "features")``, the reconstruction ``("next", "reco_<obs_key>")``,
-    its target ``("next", "<obs_key>_target")`` (bit-depth-preprocessed pixels, or the vector
-    itself), the predicted ``("next", "reward")`` and, with ``continuation=True``,
-    ``("next", "continue_logits")``. Like TorchRL's Dreamer world model it overwrites
+    ``("next", "state" | "belief" | "features")``, the reconstruction
+    ``("next", "reco_<obs_key>")``, its target ``("next", "<obs_key>_target")``
+    (bit-depth-preprocessed pixels, or the vector itself), the predicted
+    ``("next", "reward")`` and, with ``continuation=True``, ``("next", "continue_logits")``. Like TorchRL's Dreamer world model it overwrites
     ``("next", "reward")``; losses call it on a shallow copy holding the true reward elsewhere.
 
     Args:
