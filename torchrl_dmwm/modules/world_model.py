@@ -41,8 +41,9 @@ class DMWMWorldModel(WorldModelWrapper):
     ``("next", "state" | "belief" | "features")``, the reconstruction
     ``("next", "reco_<obs_key>")``, its target ``("next", "<obs_key>_target")``
     (bit-depth-preprocessed pixels, or the vector itself), the predicted
-    ``("next", "reward")`` and, with ``continuation=True``, ``("next", "continue_logits")``. Like TorchRL's Dreamer world model it overwrites
-    ``("next", "reward")``; losses call it on a shallow copy holding the true reward elsewhere.
+    ``("next", "reward")`` and, with ``continuation=True``, ``("next", "continue_logits")``.
+    Like TorchRL's Dreamer world model it overwrites ``("next", "reward")``; losses call it on
+    a shallow copy holding the true reward elsewhere.
 
     Args:
         obs_shape: observation shape, ``(3, 64, 64)`` for pixels or ``(obs_dim,)``.
