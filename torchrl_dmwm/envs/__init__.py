@@ -1,0 +1,18 @@
+"""Environments: the env factory (DMC with in-env action repeat, gymnasium)."""
+
+from torchrl_dmwm.envs.dmc import ActionRepeat, DMCEnv
+from torchrl_dmwm.envs.factory import (
+    DMC_ACTION_REPEAT,
+    DMC_TASKS,
+    default_action_repeat,
+    make_env,
+)
+
+__all__ = [
+    "DMC_ACTION_REPEAT",
+    "DMC_TASKS",
+    "ActionRepeat",
+    "DMCEnv",
+    "default_action_repeat",
+    "make_env",
+]
