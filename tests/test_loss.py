@@ -1,0 +1,367 @@
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.objectives import DreamerModelLoss
+
+from torchrl_dmwm.modules.actor_critic import make_actor
+from torchrl_dmwm.modules.logic import LINN
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+from torchrl_dmwm.objectives.dmwm import DMWMLoss
+from torchrl_dmwm.objectives.optim import DMWMOptimizers
+
+SIZES = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=16)
+ALL_WEIGHTS = (
+    "dyn_weight",
+    "rep_weight",
+    "reco_weight",
+    "reward_weight",
+    "logic_weight",
+    "feedback_posterior_weight",
+    "feedback_imagination_weight",
+)
+
+
+def make_loss(pixels=False, actor=True, **kwargs):
+    if pixels:
+        wm = DMWMWorldModel(
+            (3, 64, 64),
+            2,
+            cnn_channels=4,
+            embedding_dim=128,
+            belief_dim=16,
+            state_dim=4,
+            hidden_dim=16,
+        )
+    else:
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+    linn = LINN(wm.feature_dim, 2, logic_dim=8, embed_hidden=16, op_hidden=8, depth=3)
+    policy = make_actor(Bounded(-1.0, 1.0, (2,)), state_dim=4, belief_dim=16, num_cells=16)
+    kwargs.setdefault("imagination_horizon", 4)
+    loss = DMWMLoss(wm, linn, actor=policy if actor else None, **kwargs)
+    return loss, wm, linn, policy
+
+
+def make_batch(pixels=False, batch=3, steps=6):
+    td = TensorDict(
+        {
+            "action": torch.rand(batch, steps, 2) * 2 - 1,
+            "is_init": torch.zeros(batch, steps, 1, dtype=torch.bool),
+            ("next", "reward"): torch.randn(batch, steps, 1),
+            ("next", "terminated"): torch.zeros(batch, steps, 1, dtype=torch.bool),
+        },
+        [batch, steps],
+    )
+    if pixels:
+        td["next", "pixels"] = torch.randint(0, 256, (batch, steps, 3, 64, 64), dtype=torch.uint8)
+    else:
+        td["next", "observation"] = torch.randn(batch, steps, 5)
+    return td
+
+
+def grads_of(module):
+    return {n: p.grad for n, p in module.named_parameters()}
+
+
+def touched(module):
+    return {n for n, g in grads_of(module).items() if g is not None and g.abs().sum() > 0}
+
+
+class TestKeys:
+    def test_default_keys(self):
+        loss, *_ = make_loss()
+        assert loss.tensor_keys.action == "action"
+        assert loss.tensor_keys.reward == "reward"
+        assert loss.tensor_keys.observation == "observation"  # taken from the world model
+        assert loss.tensor_keys.reco_observation == "reco_observation"
+        assert loss.tensor_keys.features == "features"
+        assert loss.tensor_keys.prior_mean == "prior_mean"
+        pix, *_ = make_loss(pixels=True)
+        assert pix.tensor_keys.observation == "pixels"
+        assert pix.tensor_keys.observation_target == "pixels_target"
+
+    def test_set_keys_remaps_and_rejects_unknown(self):
+        loss, *_ = make_loss()
+        loss.set_keys(reward=("extra", "true_reward"), action="act")
+        assert loss.tensor_keys.reward == ("extra", "true_reward")
+        batch = make_batch()
+        batch["next", "extra", "true_reward"] = batch["next", "reward"]
+        batch["act"] = batch["action"]
+        with pytest.raises(KeyError, match="act"):
+            loss(batch.exclude("act"))
+        # the world model itself reads "action": a remapped action key must exist for the loss
+        out = loss(batch)
+        assert torch.isfinite(out["loss_model_reward"])
+        with pytest.raises(ValueError):
+            loss.set_keys(not_a_key="x")
+
+
+class TestLossTerms:
+    def test_returns_one_tensordict_of_scalars_without_warnings(self):
+        loss, *_ = make_loss()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            out = loss(make_batch())
+        assert isinstance(out, TensorDict)
+        expected = (
+            {
+                "loss_model_reco",
+                "loss_model_reward",
+                "loss_model_dyn",
+                "loss_model_rep",
+                "loss_logic",
+                "loss_logic_reg",
+                "loss_feedback_posterior",
+                "loss_feedback_imagination",
+                "kl",
+                "reco_error",
+                "consistency_posterior",
+                "consistency_imagination",
+                "global_chain",
+            }
+            | {f"logic_r{i}" for i in range(1, 15)}
+            | {f"logic_depth_{k}" for k in range(4)}
+        )
+        assert expected <= set(out.keys())
+        for key, value in out.items():
+            assert value.shape == (), key
+            assert torch.isfinite(value), key
+            if not key.startswith("loss_"):
+                assert not value.requires_grad, key
+
+    @pytest.mark.parametrize(
+        "term, reaches, excludes",
+        [
+            ("loss_model_reco", {"encoder", "prior", "posterior", "decoder"}, {"reward_net"}),
+            ("loss_model_reward", {"encoder", "prior", "posterior", "reward_net"}, {"decoder"}),
+            ("loss_model_dyn", {"encoder", "prior", "posterior"}, {"decoder", "reward_net"}),
+            ("loss_model_rep", {"encoder", "prior", "posterior"}, {"decoder", "reward_net"}),
+            ("loss_feedback_posterior", {"encoder", "prior", "posterior"}, {"decoder"}),
+            ("loss_feedback_imagination", {"prior"}, {"encoder", "posterior", "decoder"}),
+        ],
+    )
+    def test_world_model_terms_reach_exactly_their_parameters(self, term, reaches, excludes):
+        loss, wm, linn, actor = make_loss(free_nats=0.0)
+        loss(make_batch())[term].backward()
+
+        def has_grad(part):
+            return any(p.grad is not None and p.grad.abs().sum() > 0 for p in part.parameters())
+
+        for part in reaches:
+            assert has_grad(getattr(wm, part)), (term, part)
+        for part in excludes:
+            assert all(p.grad is None for p in getattr(wm, part).parameters()), (term, part)
+        if term == "loss_feedback_imagination":
+            prior_ids = {id(p) for p in wm.prior.parameters()}
+            for param in wm.parameters():
+                if id(param) not in prior_ids:
+                    assert param.grad is None
+        # frozen modules leave no gradient at all, not even zeros
+        assert all(p.grad is None for p in linn.parameters()), term
+        assert all(p.grad is None for p in actor.parameters()), term
+        assert all(p.requires_grad for p in linn.parameters())  # unfrozen afterwards
+        assert all(p.requires_grad for p in actor.parameters())
+
+    @pytest.mark.parametrize("term", ["loss_logic", "loss_logic_reg"])
+    def test_logic_terms_reach_only_linn(self, term):
+        loss, wm, linn, actor = make_loss()
+        loss(make_batch())[term].backward()
+        assert all(g is None for g in grads_of(wm).values())
+        assert touched(linn)
+        assert not touched(actor)
+
+    def test_weights_scale_their_terms(self):
+        batch = make_batch()
+        torch.manual_seed(0)
+        base, *_ = make_loss(free_nats=0.0)
+        torch.manual_seed(0)
+        doubled, *_ = make_loss(free_nats=0.0, **{w: 2.0 for w in ALL_WEIGHTS})
+        torch.manual_seed(1)
+        out_base = base(batch)
+        torch.manual_seed(1)
+        out_doubled = doubled(batch)
+        for key in out_base.keys():
+            if key.startswith("loss_"):
+                torch.testing.assert_close(out_doubled[key], 2 * out_base[key], msg=key)
+
+    def test_zero_weights_zero_terms(self):
+        loss, *_ = make_loss(**{w: 0.0 for w in ALL_WEIGHTS})
+        out = loss(make_batch())
+        for key in out.keys():
+            if key.startswith("loss_"):
+                assert out[key] == 0, key
+        assert out["consistency_posterior"] > 0  # S2 still measured
+
+    def test_free_nats_clamp(self):
+        loss, wm, *_ = make_loss(free_nats=1e4)
+        out = loss(make_batch())
+        assert out["loss_model_dyn"] == 1e4
+        assert out["loss_model_rep"] == 1e4
+        assert out["kl"] < 1e4
+        (out["loss_model_dyn"] + out["loss_model_rep"]).backward()
+        assert not touched(wm)
+
+    def test_no_actor_skips_imagination_with_message(self, caplog):
+        with caplog.at_level("WARNING", logger="torchrl_dmwm"):
+            loss, *_ = make_loss(actor=False)
+        assert "no actor given" in caplog.text
+        out = loss(make_batch())
+        assert "loss_feedback_imagination" not in out.keys()
+
+
+class TestDreamerBaselineEquivalence:
+    def _torchrl_loss(self, wm, free_nats, pixels):
+        reference = DreamerModelLoss(wm, free_nats=free_nats)
+        key = "pixels" if pixels else "observation"
+        reference.set_keys(pixels=f"{key}_target", reco_pixels=f"reco_{key}")
+        return reference
+
+    @pytest.mark.pixels
+    @pytest.mark.parametrize("free_nats", [0.0, 3.0])
+    def test_pixels_match_dreamer_model_loss(self, free_nats):
+        loss, wm, *_ = make_loss(pixels=True, actor=False, free_nats=free_nats)
+        batch = make_batch(pixels=True, steps=4)
+        reference = self._torchrl_loss(wm, free_nats, pixels=True)
+        torch.manual_seed(7)
+        ours = loss(batch)
+        torch.manual_seed(7)
+        theirs, _ = reference(batch)
+        torch.testing.assert_close(ours["loss_model_reco"], theirs["loss_model_reco"][0])
+        torch.testing.assert_close(ours["loss_model_reward"], theirs["loss_model_reward"][0])
+        torch.testing.assert_close(ours["loss_model_dyn"], theirs["loss_model_kl"][0])
+        torch.testing.assert_close(ours["loss_model_rep"], theirs["loss_model_kl"][0])
+        # gradients: dyn + rep together give the plain KL's gradient
+        (ours["loss_model_dyn"] + ours["loss_model_rep"]).backward()
+        ours_grad = {n: p.grad.clone() for n, p in wm.named_parameters() if p.grad is not None}
+        wm.zero_grad(set_to_none=True)
+        theirs["loss_model_kl"].sum().backward()
+        theirs_grad = {n: p.grad.clone() for n, p in wm.named_parameters() if p.grad is not None}
+        assert ours_grad.keys() == theirs_grad.keys()
+        for name in ours_grad:
+            torch.testing.assert_close(ours_grad[name], theirs_grad[name], msg=name)
+
+    def test_vector_reconstruction_sums_over_observation_dims_only(self):
+        loss, wm, *_ = make_loss(actor=False)
+        batch = make_batch()
+        torch.manual_seed(3)
+        ours = loss(batch)
+        torch.manual_seed(3)
+        data = wm(batch.copy())
+        error = (data["next", "reco_observation"] - data["next", "observation_target"]).pow(2)
+        torch.testing.assert_close(ours["loss_model_reco"], error.sum(-1).mean())
+        # TorchRL's DreamerModelLoss sums over the last three dims: batch and time too (B * T)
+        torch.manual_seed(3)
+        theirs, _ = self._torchrl_loss(wm, 3.0, pixels=False)(batch)
+        torch.testing.assert_close(theirs["loss_model_reco"][0], error.sum())
+        torch.testing.assert_close(ours["loss_model_dyn"], theirs["loss_model_kl"][0])
+
+
+class TestBadInput:
+    def test_missing_keys_and_shapes(self):
+        loss, *_ = make_loss()
+        batch = make_batch()
+        with pytest.raises(KeyError, match="observation"):
+            loss(batch.exclude(("next", "observation")))
+        with pytest.raises(KeyError, match="reward"):
+            loss(batch.exclude(("next", "reward")))
+        with pytest.raises(ValueError, match=r"\[B, T\]"):
+            loss(batch[0])
+        bad = batch.clone()
+        bad["next", "reward"] = torch.randn(3, 6, 2)
+        with pytest.raises(ValueError, match="reward"):
+            loss(bad)
+        bad = batch.clone()
+        bad["next", "observation"] = torch.randn(3, 6, 4)
+        with pytest.raises(ValueError, match="observation"):
+            loss(bad)
+        bad = batch.clone()
+        bad["is_init"][0, 2] = True
+        with pytest.raises(ValueError, match="episode boundary"):
+            loss(bad)
+
+    def test_non_finite_batch_raises(self):
+        loss, wm, *_ = make_loss()
+        before = [p.clone() for p in wm.parameters()]
+        batch = make_batch()
+        batch["next", "observation"][1, 2, 0] = float("nan")
+        with pytest.raises(ValueError, match="non-finite"):
+            loss(batch)
+        assert all(torch.equal(a, b) for a, b in zip(before, wm.parameters()))
+
+    def test_mismatched_linn_raises(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        with pytest.raises(ValueError, match="features"):
+            DMWMLoss(wm, LINN(wm.feature_dim + 1, 2, logic_dim=8, depth=2))
+        with pytest.raises(ValueError, match="actions"):
+            DMWMLoss(wm, LINN(wm.feature_dim, 3, logic_dim=8, depth=2))
+
+
+class TestTraining:
+    def test_reset_parameters_recursive(self):
+        loss, wm, linn, _ = make_loss()
+        before = {n: p.clone() for n, p in loss.named_parameters()}
+        loss.reset_parameters_recursive()
+        changed = [n for n, p in loss.named_parameters() if not torch.equal(p, before[n])]
+        assert any(n.startswith("world_model.") for n in changed)
+        assert any(n.startswith("linn.") for n in changed)
+
+    def test_optimizers_route_groups(self):
+        loss, wm, linn, actor = make_loss()
+        optim = DMWMOptimizers(loss)
+        parts = {
+            "encoder": wm.encoder,
+            "prior": wm.prior,
+            "decoder": wm.decoder,
+            "linn": linn,
+            "actor": actor,
+        }
+        before = {name: [p.clone() for p in m.parameters()] for name, m in parts.items()}
+        norms = optim.step(loss(make_batch()))
+        assert set(norms) == {"model", "logic", "transition"}
+        assert all(v > 0 for v in norms.values())
+
+        def moved(name):
+            return any(
+                not torch.equal(a, b) for a, b in zip(before[name], parts[name].parameters())
+            )
+
+        assert moved("encoder") and moved("prior") and moved("decoder") and moved("linn")
+        assert not moved("actor")
+        assert all(p.grad is None for p in loss.parameters())
+
+    def test_short_optimisation_lowers_every_loss_term(self):
+        torch.manual_seed(0)
+        loss, wm, linn, _ = make_loss(free_nats=0.0, imagination_horizon=4)
+        # a fixed synthetic dataset from a smooth deterministic system
+        steps, batch = 8, 16
+        actions = torch.rand(batch, steps, 2) * 2 - 1
+        obs = torch.zeros(batch, steps, 5)
+        x = torch.randn(batch, 5) * 0.5
+        for t in range(steps):
+            x = 0.9 * x + 0.3 * torch.nn.functional.pad(actions[:, t], (0, 3))
+            obs[:, t] = x
+        data = TensorDict(
+            {
+                "action": actions,
+                ("next", "observation"): obs,
+                ("next", "reward"): obs[..., :1].clone(),
+            },
+            [batch, steps],
+        )
+        optim = DMWMOptimizers(loss, model_lr=3e-3)
+
+        def evaluate():
+            torch.manual_seed(123)
+            with torch.no_grad():
+                return {k: v.item() for k, v in loss(data).items() if k.startswith("loss_")}
+
+        first = evaluate()
+        for _ in range(120):
+            optim.step(loss(data))
+        last = evaluate()
+        # measured (seed 0): dyn/rep 0.66 -> 0.10, reco 0.97 -> 0.44, reward 0.46 -> 0.09,
+        # logic 4.07 -> 2.50, logic_reg 0.53 -> 0.47, feedback 0.67 -> 0.38 / 4.07 -> 2.50
+        for key in first:
+            assert last[key] < first[key], (key, first[key], last[key])

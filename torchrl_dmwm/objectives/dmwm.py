@@ -1,0 +1,362 @@
+"""DMWMLoss: System 1, System 2 and their feedback as one TorchRL ``LossModule``.
+
+Paper §2.1 Eq. 2 (RSSM-S1 ELBO with dynamics / representation KL), §2.2 Eq. 12–14 (LINN-S2),
+§2.3 Eq. 15–16 and Algorithm 1 (S2 → S1 feedback); decisions in DESIGN.md §2.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torch.distributions import Normal, kl_divergence
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import LossModule
+from torchrl.objectives.utils import hold_out_net
+
+from torchrl_dmwm.modules.logic import LINN
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+_LOGGER = logging.getLogger("torchrl_dmwm")
+
+
+def _next(key: NestedKey) -> tuple:
+    return ("next", *((key,) if isinstance(key, str) else unravel_key(key)))
+
+
+def _reset_module(module: nn.Module) -> None:
+    for sub in module.modules():
+        if sub is not module and hasattr(sub, "reset_parameters"):
+            sub.reset_parameters()
+
+
+class DMWMLoss(LossModule):
+    """The DMWM world-model loss: RSSM-S1, LINN-S2 and the S2 → S1 feedback terms.
+
+    ``forward`` runs the world model on a ``[B, T]`` replay slice and returns one TensorDict:
+
+    - ``loss_model_reco``, ``loss_model_reward`` (and ``loss_model_continue`` with a
+      continuation head), ``loss_model_dyn = KL[sg(q) ‖ p]`` and ``loss_model_rep =
+      KL[q ‖ sg(p)]`` (Eq. 2), free nats applied to the KL summed over state dims per (batch,
+      time) element, each already weighted. Reconstruction and reward errors are squared errors
+      summed over the observation's own dims and averaged over batch and time.
+    - ``loss_logic`` and ``loss_logic_reg``: L_S2 (Eq. 14) on **detached** posterior features,
+      so only LINN learns from them (S1 → S2).
+    - ``loss_feedback_posterior = −mean ln C(φ)`` on the posterior features with LINN frozen:
+      the logical ELBO term (Eq. 16), gradient into System 1 only.
+    - ``loss_feedback_imagination``: the logic loss (Eq. 12, summed over depths) of
+      ``imagination_horizon``-step prior rollouts from detached posterior starts under the given
+      actor (actions detached, actor and LINN frozen): gradient into the transition model (prior
+      MLPs + GRU) only (Algorithm 1). Absent when no actor is given.
+    - detached metrics: ``kl`` (before free nats), ``reco_error`` (per-element MSE),
+      ``consistency_posterior``, ``consistency_imagination``, ``global_chain``, ``logic_r1`` …
+      ``logic_r14``, ``logic_depth_0`` … and ``logic_l2``.
+
+    With every logic weight at 0 it is the Dreamer baseline; LINN is still trained on the same
+    data (``logic_weight`` scales S2's own loss), so its consistency can be compared.
+
+    The LINN terms read transitions ``(features_t, action_{t+1}) → features_{t+1}`` along the
+    slice, so a slice must not cross an episode boundary (TorchRL's ``SliceSampler`` guarantees
+    it); an ``is_init`` after the first step raises.
+
+    Reference: Wang et al., "Dual-Mind World Models", NeurIPS 2025, Algorithm 1.
+
+    Args:
+        world_model: a :class:`~torchrl_dmwm.modules.DMWMWorldModel`.
+        linn: a :class:`~torchrl_dmwm.modules.LINN` on ``world_model.feature_dim`` features.
+
+    Keyword Args:
+        free_nats: KL free nats (Table 3: 3).
+        dyn_weight: weight of the dynamics KL ``KL[sg(q) ‖ p]``.
+        rep_weight: weight of the representation KL ``KL[q ‖ sg(p)]``.
+        reco_weight: weight of the reconstruction error.
+        reward_weight: weight of the reward error.
+        continue_weight: weight of the continuation BCE (models with a continuation head).
+        logic_weight: weight of LINN's own loss (``loss_logic`` and ``loss_logic_reg``).
+        feedback_posterior_weight: weight of the S2 → S1 logical ELBO term.
+        feedback_imagination_weight: weight of the imagination feedback term.
+        imagination_horizon: imagined steps for the imagination feedback (paper: 30).
+        imagination_starts: number of posterior states the imagination starts from, sampled
+            without replacement from the ``B * T`` of a batch; ``None`` uses all of them.
+        actor: actor reading ``"state"`` / ``"belief"`` and writing ``"action"``; needed for the
+            imagination feedback.
+        check_finite: raise ``ValueError`` on a batch with non-finite entries and
+            ``FloatingPointError`` on a non-finite loss, instead of letting NaN reach the
+            parameters.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_dmwm import DMWMWorldModel, LINN, DMWMLoss
+        >>> from torchrl_dmwm.modules import make_actor
+        >>> wm = DMWMWorldModel((5,), 1, belief_dim=16, state_dim=4, hidden_dim=16,
+        ...                     embedding_dim=16)
+        >>> linn = LINN(wm.feature_dim, 1, logic_dim=8, depth=3)
+        >>> actor = make_actor(Bounded(-1.0, 1.0, (1,)), state_dim=4, belief_dim=16)
+        >>> loss = DMWMLoss(wm, linn, actor=actor, imagination_horizon=5)
+        >>> batch = TensorDict({"action": torch.rand(2, 8, 1),
+        ...                     ("next", "observation"): torch.randn(2, 8, 5),
+        ...                     ("next", "reward"): torch.randn(2, 8, 1)}, [2, 8])
+        >>> sorted(k for k in loss(batch).keys() if k.startswith("loss_"))  # doctest: +ELLIPSIS
+        ['loss_feedback_imagination', 'loss_feedback_posterior', 'loss_logic', ...]
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read from the input TensorDict; model outputs are read under ``"next"``.
+
+        Attributes:
+            action (NestedKey): the action taken at each step. Defaults to ``"action"``.
+            reward (NestedKey): the true reward, read at ``("next", reward)`` before the world
+                model overwrites it with its prediction. Defaults to ``"reward"``.
+            terminated (NestedKey): termination flag at ``("next", terminated)``, the
+                continuation target. Defaults to ``"terminated"``.
+            is_init (NestedKey): episode-start flag. Defaults to ``"is_init"``.
+            observation (NestedKey): the raw observation at ``("next", observation)``.
+                Defaults to the world model's observation key (``"pixels"`` or
+                ``"observation"``).
+            observation_target (NestedKey): the reconstruction target at ``("next", ...)``.
+                Defaults to ``"<observation>_target"``.
+            reco_observation (NestedKey): the reconstruction at ``("next", ...)``. Defaults to
+                ``"reco_<observation>"``.
+            prior_mean (NestedKey): Defaults to ``"prior_mean"`` (under ``"next"``).
+            prior_std (NestedKey): Defaults to ``"prior_std"`` (under ``"next"``).
+            posterior_mean (NestedKey): Defaults to ``"posterior_mean"`` (under ``"next"``).
+            posterior_std (NestedKey): Defaults to ``"posterior_std"`` (under ``"next"``).
+            predicted_reward (NestedKey): the reward prediction. Defaults to ``"reward"``
+                (under ``"next"``, as in TorchRL's Dreamer world model).
+            continue_logits (NestedKey): Defaults to ``"continue_logits"`` (under ``"next"``).
+            state (NestedKey): posterior state. Defaults to ``"state"`` (under ``"next"``).
+            belief (NestedKey): posterior belief. Defaults to ``"belief"`` (under ``"next"``).
+            features (NestedKey): ``cat(belief, state)``. Defaults to ``"features"``.
+        """
+
+        action: NestedKey = "action"
+        reward: NestedKey = "reward"
+        terminated: NestedKey = "terminated"
+        is_init: NestedKey = "is_init"
+        observation: NestedKey = "pixels"
+        observation_target: NestedKey = "pixels_target"
+        reco_observation: NestedKey = "reco_pixels"
+        prior_mean: NestedKey = "prior_mean"
+        prior_std: NestedKey = "prior_std"
+        posterior_mean: NestedKey = "posterior_mean"
+        posterior_std: NestedKey = "posterior_std"
+        predicted_reward: NestedKey = "reward"
+        continue_logits: NestedKey = "continue_logits"
+        state: NestedKey = "state"
+        belief: NestedKey = "belief"
+        features: NestedKey = "features"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        world_model: DMWMWorldModel,
+        linn: LINN,
+        *,
+        free_nats: float = 3.0,
+        dyn_weight: float = 1.0,
+        rep_weight: float = 1.0,
+        reco_weight: float = 1.0,
+        reward_weight: float = 1.0,
+        continue_weight: float = 1.0,
+        logic_weight: float = 1.0,
+        feedback_posterior_weight: float = 1.0,
+        feedback_imagination_weight: float = 1.0,
+        imagination_horizon: int = 30,
+        imagination_starts: int | None = None,
+        actor: TensorDictModule | None = None,
+        check_finite: bool = True,
+    ):
+        super().__init__()
+        if linn.feature_dim != world_model.feature_dim:
+            raise ValueError(
+                f"LINN expects {linn.feature_dim} features but the world model produces "
+                f"{world_model.feature_dim} (belief_dim + state_dim)."
+            )
+        if linn.action_dim != world_model.action_dim:
+            raise ValueError(
+                f"LINN expects {linn.action_dim}-dim actions, the world model "
+                f"{world_model.action_dim}."
+            )
+        if imagination_horizon < 1:
+            raise ValueError(f"imagination_horizon must be >= 1, got {imagination_horizon}.")
+        self.world_model = world_model
+        self.linn = linn
+        self.free_nats = free_nats
+        self.dyn_weight = dyn_weight
+        self.rep_weight = rep_weight
+        self.reco_weight = reco_weight
+        self.reward_weight = reward_weight
+        self.continue_weight = continue_weight
+        self.logic_weight = logic_weight
+        self.feedback_posterior_weight = feedback_posterior_weight
+        self.feedback_imagination_weight = feedback_imagination_weight
+        self.imagination_horizon = imagination_horizon
+        self.imagination_starts = imagination_starts
+        self.check_finite = check_finite
+        # The actor is used frozen and must not be counted among this loss' parameters.
+        self.__dict__["actor"] = actor
+        if actor is None and feedback_imagination_weight != 0:
+            # A logged message, not a Python warning: the default path stays warning-free.
+            _LOGGER.warning(
+                "DMWMLoss: no actor given, so loss_feedback_imagination is skipped; pass "
+                "actor=... to train the transition model on imagined rollouts (Algorithm 1)."
+            )
+        obs = world_model.obs_key
+        self.set_keys(
+            observation=obs, observation_target=f"{obs}_target", reco_observation=f"reco_{obs}"
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def reset_parameters_recursive(self) -> None:
+        """Re-initialise the world model and LINN (TorchRL's version only visits modules kept
+        outside ``_modules``)."""
+        _reset_module(self.world_model)
+        _reset_module(self.linn)
+
+    # ------------------------------------------------------------------------------ forward
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Compute every loss term and metric on a ``[B, T]`` replay slice."""
+        keys = self.tensor_keys
+        self._check_batch(tensordict)
+        data = tensordict.copy()
+        true_reward = data.get(_next(keys.reward))
+        data = self.world_model(data)
+        out = {}
+        out.update(self._model_losses(data, true_reward))
+        features = data.get(_next(keys.features))
+        actions = data.get(keys.action)[..., 1:, :]
+        out.update(self._logic_losses(features, actions))
+        if self.actor is not None:
+            out.update(self._imagination_feedback(data))
+        result = TensorDict(out, [])
+        if self.check_finite:
+            bad = [k for k, v in result.items() if not torch.isfinite(v).all()]
+            if bad:
+                raise FloatingPointError(f"DMWMLoss: non-finite loss terms {bad}.")
+        return result
+
+    def _check_batch(self, tensordict: TensorDictBase) -> None:
+        keys = self.tensor_keys
+        required = [keys.action, _next(keys.observation), _next(keys.reward)]
+        for key in required:
+            if tensordict.get(key, None) is None:
+                raise KeyError(f"DMWMLoss: the batch has no entry {key!r}.")
+        if tensordict.ndim != 2:
+            raise ValueError(
+                f"DMWMLoss expects a [B, T] batch of slices, got batch size "
+                f"{tuple(tensordict.batch_size)}."
+            )
+        if tensordict.shape[-1] < 2:
+            raise ValueError("DMWMLoss needs slices of at least 2 steps for the logic terms.")
+        is_init = tensordict.get(keys.is_init, None)
+        if is_init is not None and is_init[:, 1:].any():
+            raise ValueError(
+                "DMWMLoss: a slice crosses an episode boundary (is_init after its first step); "
+                "sample slices within episodes (SliceSampler with a trajectory key)."
+            )
+        reward = tensordict.get(_next(keys.reward))
+        if reward.shape != (*tensordict.shape, 1):
+            raise ValueError(
+                f"DMWMLoss: ('next', {keys.reward!r}) has shape {tuple(reward.shape)}, expected "
+                f"{(*tensordict.shape, 1)}."
+            )
+        if self.check_finite:
+            for key in required:
+                value = tensordict.get(key)
+                if value.is_floating_point() and not torch.isfinite(value).all():
+                    raise ValueError(f"DMWMLoss: the batch entry {key!r} has non-finite values.")
+
+    def _model_losses(self, data: TensorDictBase, true_reward: torch.Tensor) -> dict:
+        keys = self.tensor_keys
+        prior = Normal(data.get(_next(keys.prior_mean)), data.get(_next(keys.prior_std)))
+        post = Normal(data.get(_next(keys.posterior_mean)), data.get(_next(keys.posterior_std)))
+        prior_sg = Normal(prior.loc.detach(), prior.scale.detach())
+        post_sg = Normal(post.loc.detach(), post.scale.detach())
+        kl_dyn = kl_divergence(post_sg, prior).sum(-1)
+        kl_rep = kl_divergence(post, prior_sg).sum(-1)
+        reco = data.get(_next(keys.reco_observation))
+        target = data.get(_next(keys.observation_target))
+        obs_dims = tuple(range(data.ndim, reco.ndim))
+        reco_error = (reco - target).pow(2).sum(obs_dims)
+        reward_error = (data.get(_next(keys.predicted_reward)) - true_reward).pow(2).squeeze(-1)
+        out = {
+            "loss_model_dyn": self.dyn_weight * kl_dyn.clamp_min(self.free_nats).mean(),
+            "loss_model_rep": self.rep_weight * kl_rep.clamp_min(self.free_nats).mean(),
+            "loss_model_reco": self.reco_weight * reco_error.mean(),
+            "loss_model_reward": self.reward_weight * reward_error.mean(),
+            "kl": kl_rep.detach().mean(),
+            "reco_error": (reco - target).detach().pow(2).mean(),
+        }
+        logits = data.get(_next(keys.continue_logits), None)
+        if logits is not None:
+            terminated = data.get(_next(keys.terminated), None)
+            if terminated is None:
+                raise KeyError(
+                    f"DMWMLoss: the world model has a continuation head but the batch has no "
+                    f"{_next(keys.terminated)!r}."
+                )
+            target_continue = (~terminated.bool()).to(logits.dtype)
+            out["loss_model_continue"] = self.continue_weight * (
+                nn.functional.binary_cross_entropy_with_logits(logits, target_continue)
+            )
+        return out
+
+    def _logic_losses(self, features: torch.Tensor, actions: torch.Tensor) -> dict:
+        s2 = self.linn.loss(features.detach(), actions.detach())
+        out = {
+            "loss_logic": self.logic_weight * s2["loss_logic"],
+            "loss_logic_reg": self.logic_weight * s2["loss_logic_reg"],
+            "logic_l2": s2["l2"],
+        }
+        for name, value in s2.items():
+            if name.startswith("r") or name.startswith("logic_"):
+                out[f"logic_{name}" if name.startswith("r") else name] = value
+        with hold_out_net(self.linn):
+            consistency = self.linn.consistency(features, actions.detach())
+            out["loss_feedback_posterior"] = (
+                -self.feedback_posterior_weight * consistency.clamp_min(1e-6).log().mean()
+            )
+            with torch.no_grad():
+                out["global_chain"] = self.linn.global_chain(features, actions).mean()
+        out["consistency_posterior"] = consistency.detach().mean()
+        return out
+
+    def _imagination_feedback(self, data: TensorDictBase) -> dict:
+        keys = self.tensor_keys
+        state = data.get(_next(keys.state)).detach().flatten(0, -2)
+        belief = data.get(_next(keys.belief)).detach().flatten(0, -2)
+        if self.imagination_starts is not None and self.imagination_starts < state.shape[0]:
+            index = torch.randperm(state.shape[0], device=state.device)[: self.imagination_starts]
+            state, belief = state[index], belief[index]
+        features, actions = [torch.cat([belief, state], -1)], []
+        prior = self.world_model.prior
+        with hold_out_net(self.actor), set_exploration_type(ExplorationType.RANDOM):
+            for _ in range(self.imagination_horizon):
+                with torch.no_grad():
+                    td = TensorDict(
+                        {"state": state.detach(), "belief": belief.detach()}, [state.shape[0]]
+                    )
+                    action = self.actor(td).get("action")
+                _, _, state, belief = prior(state, belief, action)
+                actions.append(action)
+                features.append(torch.cat([belief, state], -1))
+        features = torch.stack(features, -2)
+        actions = torch.stack(actions, -2)
+        with hold_out_net(self.linn):
+            loss = self.linn.loss(features, actions)["loss_logic"]
+            with torch.no_grad():
+                consistency = self.linn.consistency(features, actions).mean()
+        return {
+            "loss_feedback_imagination": self.feedback_imagination_weight * loss,
+            "consistency_imagination": consistency,
+        }

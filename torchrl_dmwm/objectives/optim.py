@@ -1,0 +1,117 @@
+"""The optimisers of Algorithm 1, each on its own loss terms and parameters.
+
+``DMWMLoss`` returns every term in one TensorDict; :class:`DMWMOptimizers` routes them:
+
+- ``"model"``: System 1 (all world-model parameters), Adam lr 1e-3 eps 1e-4 (Table 3), on
+  ``loss_model_*`` + ``loss_feedback_posterior``;
+- ``"logic"``: LINN, SGD lr 1e-2 (DESIGN.md §2), on ``loss_logic`` + ``loss_logic_reg``;
+- ``"transition"``: the prior MLPs and GRU, Adam, on ``loss_feedback_imagination``.
+
+Gradients of every group are taken before any parameter moves (the transition parameters
+belong to both the model and the transition group), then each group is clipped to
+``grad_clip`` and stepped.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from torchrl_dmwm.objectives.dmwm import DMWMLoss
+
+
+class DMWMOptimizers:
+    """Adam for System 1, SGD for LINN and Adam for the transition feedback (Algorithm 1).
+
+    Args:
+        loss_module: the :class:`DMWMLoss` whose world model and LINN are optimised.
+
+    Keyword Args:
+        model_lr: System 1 learning rate (Table 3: 1e-3).
+        model_eps: System 1 Adam epsilon (Table 3: 1e-4).
+        logic_lr: LINN SGD learning rate (1e-2).
+        logic_weight_decay: LINN weight decay, the parameter part of Eq. 13 (β_ℓ2 = 1e-5).
+        transition_lr: learning rate of the imagination feedback on the transition model.
+        transition_eps: its Adam epsilon.
+        grad_clip: gradient-norm clip of every group (Table 3: 100).
+
+    Examples:
+        >>> optim = DMWMOptimizers(loss_module)  # doctest: +SKIP
+        >>> metrics = optim.step(loss_module(batch))  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        loss_module: DMWMLoss,
+        *,
+        model_lr: float = 1e-3,
+        model_eps: float = 1e-4,
+        logic_lr: float = 1e-2,
+        logic_weight_decay: float = 1e-5,
+        transition_lr: float = 1e-3,
+        transition_eps: float = 1e-4,
+        grad_clip: float = 100.0,
+    ):
+        world_model, linn = loss_module.world_model, loss_module.linn
+        self.params = {
+            "model": [p for p in world_model.parameters() if p.requires_grad],
+            "logic": [p for p in linn.parameters() if p.requires_grad],
+            "transition": [p for p in world_model.transition_parameters() if p.requires_grad],
+        }
+        self.optimizers = {
+            "model": torch.optim.Adam(self.params["model"], lr=model_lr, eps=model_eps),
+            "logic": torch.optim.SGD(
+                self.params["logic"], lr=logic_lr, weight_decay=logic_weight_decay
+            ),
+            "transition": torch.optim.Adam(
+                self.params["transition"], lr=transition_lr, eps=transition_eps
+            ),
+        }
+        self.grad_clip = grad_clip
+
+    @staticmethod
+    def group_losses(losses: TensorDictBase) -> dict[str, torch.Tensor]:
+        """Sum the loss terms of each group; groups without a term are left out."""
+        names = [k for k in losses.keys() if isinstance(k, str) and k.startswith("loss_")]
+        members = {
+            "model": [
+                n for n in names if n.startswith("loss_model_") or n == "loss_feedback_posterior"
+            ],
+            "logic": [n for n in names if n in ("loss_logic", "loss_logic_reg")],
+            "transition": [n for n in names if n == "loss_feedback_imagination"],
+        }
+        return {
+            group: sum(losses.get(n) for n in terms) for group, terms in members.items() if terms
+        }
+
+    def step(self, losses: TensorDictBase) -> dict[str, float]:
+        """Backpropagate each group's loss into its parameters, clip, step, zero the grads.
+
+        Returns:
+            The gradient norm of each group before clipping.
+        """
+        grads = {}
+        for group, loss in self.group_losses(losses).items():
+            if not loss.requires_grad:
+                continue
+            grads[group] = torch.autograd.grad(
+                loss, self.params[group], allow_unused=True, retain_graph=True
+            )
+        norms = {}
+        for group, group_grads in grads.items():
+            params = self.params[group]
+            for param, grad in zip(params, group_grads, strict=True):
+                param.grad = grad
+            norms[group] = float(torch.nn.utils.clip_grad_norm_(params, self.grad_clip))
+            self.optimizers[group].step()
+            self.optimizers[group].zero_grad(set_to_none=True)
+        return norms
+
+    def state_dict(self) -> dict:
+        """State of every optimiser, for checkpoints."""
+        return {group: opt.state_dict() for group, opt in self.optimizers.items()}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Restore the optimisers from :meth:`state_dict`."""
+        for group, opt in self.optimizers.items():
+            opt.load_state_dict(state_dict[group])
