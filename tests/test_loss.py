@@ -288,7 +288,7 @@ class TestBadInput:
         batch["next", "observation"][1, 2, 0] = float("nan")
         with pytest.raises(ValueError, match="non-finite"):
             loss(batch)
-        assert all(torch.equal(a, b) for a, b in zip(before, wm.parameters()))
+        assert all(torch.equal(a, b) for a, b in zip(before, wm.parameters(), strict=True))
 
     def test_mismatched_linn_raises(self):
         wm = DMWMWorldModel((5,), 2, **SIZES)
@@ -324,7 +324,8 @@ class TestTraining:
 
         def moved(name):
             return any(
-                not torch.equal(a, b) for a, b in zip(before[name], parts[name].parameters())
+                not torch.equal(a, b)
+                for a, b in zip(before[name], parts[name].parameters(), strict=True)
             )
 
         assert moved("encoder") and moved("prior") and moved("decoder") and moved("linn")

@@ -218,8 +218,10 @@ class DMWMLoss(LossModule):
         pass
 
     def reset_parameters_recursive(self) -> None:
-        """Re-initialise the world model and LINN (TorchRL's version only visits modules kept
-        outside ``_modules``)."""
+        """Re-initialise the world model and LINN.
+
+        TorchRL's ``LossModule`` version only visits modules kept outside ``_modules``.
+        """
         _reset_module(self.world_model)
         _reset_module(self.linn)
 
