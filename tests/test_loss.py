@@ -172,6 +172,14 @@ class TestLossTerms:
         assert touched(linn)
         assert not touched(actor)
 
+    def test_posterior_starts_written_back_detached(self):
+        loss, wm, *_ = make_loss()
+        batch = make_batch()
+        loss(batch)
+        assert batch["next", "state"].shape == (3, 6, 4)
+        assert batch["next", "belief"].shape == (3, 6, 16)
+        assert not batch["next", "state"].requires_grad
+
     def test_weights_scale_their_terms(self):
         batch = make_batch()
         torch.manual_seed(0)

@@ -57,6 +57,9 @@ class DMWMLoss(LossModule):
       ``consistency_posterior``, ``consistency_imagination``, ``global_chain``, ``logic_r1`` …
       ``logic_r14``, ``logic_depth_0`` … and ``logic_l2``.
 
+    The detached posterior ``("next", "state")`` / ``("next", "belief")`` are written back into
+    the input batch: they are the imagination starts of TorchRL's ``DreamerActorLoss``.
+
     With every logic weight at 0 it is the Dreamer baseline; LINN is still trained on the same
     data (``logic_weight`` scales S2's own loss), so its consistency can be compared.
 
@@ -64,7 +67,8 @@ class DMWMLoss(LossModule):
     slice, so a slice must not cross an episode boundary (TorchRL's ``SliceSampler`` guarantees
     it); an ``is_init`` after the first step raises.
 
-    Reference: Wang et al., "Dual-Mind World Models", NeurIPS 2025, Algorithm 1.
+    Reference: Wang et al., "DMWM: Dual-Mind World Model with Long-Term Imagination",
+    NeurIPS 2025, Algorithm 1.
 
     Args:
         world_model: a :class:`~torchrl_dmwm.modules.DMWMWorldModel`.
@@ -233,6 +237,9 @@ class DMWMLoss(LossModule):
         data = tensordict.copy()
         true_reward = data.get(_next(keys.reward))
         data = self.world_model(data)
+        # The posterior states are the actor-critic's imagination starts: hand them back.
+        for key in (keys.state, keys.belief):
+            tensordict.set(_next(key), data.get(_next(key)).detach())
         out = {}
         out.update(self._model_losses(data, true_reward))
         features = data.get(_next(keys.features))
