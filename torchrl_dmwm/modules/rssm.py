@@ -90,17 +90,44 @@ class RSSMPosteriorRollout(TensorDictModuleBase):
             state = embedding.new_zeros(*batch, state_dim)
             belief = embedding.new_zeros(*batch, belief_dim)
         keep = None if reset is None else (~reset.bool()).to(embedding.dtype)
+        posterior_step = self._posterior_step(embedding)
         outputs = []
         for t in range(steps):
             if keep is not None:
                 state = state * keep[..., t, :]
                 belief = belief * keep[..., t, :]
             prior_mean, prior_std, _, belief = self.prior(state, belief, action[..., t, :])
-            post_mean, post_std, state = self.posterior(belief, embedding[..., t, :])
+            post_mean, post_std, state = posterior_step(belief, t)
             outputs.append((prior_mean, prior_std, belief, post_mean, post_std, state))
         for key, values in zip(self.out_keys, zip(*outputs, strict=True), strict=True):
             tensordict.set(key, torch.stack(values, -2))
         return tensordict
+
+    def _posterior_step(self, embedding: torch.Tensor):
+        """Posterior ``q(z_t | h_t, e_t)`` as a function of ``(belief, t)``.
+
+        TorchRL's ``RSSMPosterior`` applies one ``Linear`` to ``cat(belief, embedding)``. Its
+        embedding half does not depend on the recurrence, so it is computed for every step in
+        one matmul before the loop; the loop only multiplies the belief half. Same maths, same
+        random draws as calling the posterior step by step.
+        """
+        projector = self.posterior.obs_rnn_to_post_projector
+        first = projector[0]
+        belief_dim = self.prior.rnn_hidden_dim
+        if not isinstance(first, torch.nn.Linear) or isinstance(
+            first, torch.nn.modules.lazy.LazyModuleMixin
+        ):
+            return lambda belief, t: self.posterior(belief, embedding[..., t, :])
+        weight_belief = first.weight[:, :belief_dim]
+        embedded = torch.nn.functional.linear(embedding, first.weight[:, belief_dim:], first.bias)
+        rest = projector[1:]
+
+        def step(belief: torch.Tensor, t: int):
+            hidden = torch.nn.functional.linear(belief, weight_belief) + embedded[..., t, :]
+            mean, std = rest(hidden)
+            return mean, std, mean + torch.randn_like(std) * std
+
+        return step
 
 
 class RSSMPriorStep(TensorDictModuleBase):
