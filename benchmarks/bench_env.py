@@ -73,50 +73,65 @@ def ours(from_pixels: bool):
     return make_env("cartpole-swingup", from_pixels=from_pixels, action_repeat=ACTION_REPEAT)
 
 
-def time_env(env, steps: int, repeats: int) -> float:
-    """Median seconds per agent step of a random-action rollout (reset excluded)."""
+def _prepare(env):
     env.set_seed(0)
     env.rollout(3, break_when_any_done=False)  # warm-up (renderer, caches)
-    times = []
+    return env
+
+
+def time_pair(envs, steps: int, repeats: int) -> list[float]:
+    """Median over ``repeats`` passes of the mean seconds per random-action agent step.
+
+    The envs are stepped alternately, one agent step each in turn, so that load changes on a
+    shared machine hit all of them alike. Resets at episode ends count; the first one does not.
+    """
+    envs = [_prepare(env) for env in envs]
+    passes = [[] for _ in envs]
     for _ in range(repeats):
-        td = env.reset()
-        t0 = time.perf_counter()
-        env.rollout(steps, break_when_any_done=False, auto_reset=False, tensordict=td)
-        times.append((time.perf_counter() - t0) / steps)
-    return statistics.median(times)
+        tds = [env.reset() for env in envs]
+        totals = [0.0] * len(envs)
+        for _ in range(steps):
+            for i, env in enumerate(envs):
+                td = env.rand_action(tds[i])
+                t0 = time.perf_counter()
+                _, tds[i] = env.step_and_maybe_reset(td)
+                totals[i] += time.perf_counter() - t0
+        for i, total in enumerate(totals):
+            passes[i].append(total / steps)
+    return [statistics.median(p) for p in passes]
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=100, help="agent steps per timed rollout")
+    parser.add_argument("--steps", type=int, default=100, help="agent steps per pixel rollout")
+    parser.add_argument(
+        "--state-steps", type=int, default=None, help="agent steps per state rollout (10 x steps)"
+    )
     parser.add_argument("--repeats", type=int, default=3, help="timed rollouts (median kept)")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    state_steps = args.state_steps or 10 * args.steps
 
     print(
-        f"cartpole-swingup, action repeat {ACTION_REPEAT}, {args.steps} agent steps x "
-        f"{args.repeats} (median), torch threads {args.threads}, "
-        f"MUJOCO_GL={os.environ['MUJOCO_GL']}"
+        f"cartpole-swingup, action repeat {ACTION_REPEAT}, {args.steps} (pixels) / "
+        f"{state_steps} (state) agent steps x {args.repeats} passes, interleaved step by step "
+        f"(median), torch threads {args.threads}, MUJOCO_GL={os.environ['MUJOCO_GL']}"
     )
     header = f"{'path':<44} {'obs':<20} {'ms/step':>8} {'steps/s':>9} {'ratio':>7}"
     print(header)
     print("-" * len(header))
+    labels = ("TorchRL DMControlEnv + FrameSkipTransform(8)", "torchrl_dmwm make_env")
     for from_pixels in (True, False):
-        rows = [
-            ("TorchRL DMControlEnv + FrameSkipTransform(8)", baseline(from_pixels)),
-            ("torchrl_dmwm make_env", ours(from_pixels)),
-        ]
+        envs = [baseline(from_pixels), ours(from_pixels)]
         key = "pixels" if from_pixels else "observation"
-        results = []
-        for label, env in rows:
-            spec = env.observation_spec[key]
-            obs = f"{key} {list(spec.shape)}" if from_pixels else f"state {list(spec.shape)}"
-            results.append((label, obs, time_env(env, args.steps, args.repeats)))
+        steps = args.steps if from_pixels else state_steps
+        secs = time_pair(envs, steps, args.repeats)
+        for label, env, sec in zip(labels, envs, secs, strict=True):
+            shape = list(env.observation_spec[key].shape)
+            obs = f"pixels {shape}" if from_pixels else f"state {shape}"
+            print(f"{label:<44} {obs:<20} {sec * 1e3:8.2f} {1 / sec:9.1f} {secs[0] / sec:6.1f}x")
             env.close()
-        base = results[0][2]
-        for label, obs, sec in results:
-            print(f"{label:<44} {obs:<20} {sec * 1e3:8.2f} {1 / sec:9.1f} {base / sec:6.1f}x")
 
 
 if __name__ == "__main__":

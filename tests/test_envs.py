@@ -409,3 +409,12 @@ def test_device_passed_through():
     assert env.base_env.device == torch.device("cpu")
     assert env.reset()["observation"].device == torch.device("cpu")
     assert make_env("gym:Pendulum-v1", device=torch.device("cpu")).device == torch.device("cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("name", ["cartpole-swingup", "gym:Pendulum-v1"])
+def test_device_cuda(name):
+    env = make_env(name, device="cuda", seed=0)
+    td = env.rollout(3)
+    assert td.device.type == "cuda"
+    assert td["next", "observation"].device.type == "cuda"
