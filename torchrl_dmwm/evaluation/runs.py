@@ -1,0 +1,304 @@
+"""Training run directories: finding, loading and evaluating them (results cached on disk).
+
+A run directory, as the example script writes it::
+
+    RUN_DIR/
+      config.yaml          # resolved config: algo, env, obs, seed, imagination_horizon,
+                           # linn.depth, ...
+      summary.json         # algo, env, obs, seed, imagination_horizon, linn_depth, final_return,
+                           # best_return, env_steps, episodes, wall_time_s, consistency_by_horizon,
+                           # eval_history: [{env_steps, episodes, return_mean, return_std}, ...]
+      checkpoints/last.pt  # {"agent": DMWMAgent.checkpoint(), "env": {name, from_pixels,
+                           #  action_repeat, image_size, max_episode_steps}, ...}
+
+:func:`evaluate_run` adds ``evaluation.json`` and ``evaluation_heatmap.npy`` beside them.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import os
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_dmwm.evaluation.episodes import collect_episodes, episode_returns
+from torchrl_dmwm.evaluation.metrics import (
+    DEFAULT_HORIZONS,
+    consistency_per_episode,
+    global_chain_diagnostic,
+    logic_heatmap,
+    open_loop_error,
+    posterior_transitions,
+    regulariser_satisfaction,
+)
+
+__all__ = [
+    "CHECKPOINT_FILE",
+    "EVALUATION_FILE",
+    "HEATMAP_FILE",
+    "HELD_OUT_SEED_OFFSET",
+    "evaluate_run",
+    "find_runs",
+    "load_evaluation",
+    "load_run",
+    "run_fields",
+]
+
+CHECKPOINT_FILE = Path("checkpoints") / "last.pt"
+EVALUATION_FILE = "evaluation.json"
+HEATMAP_FILE = "evaluation_heatmap.npy"
+#: The evaluation env is seeded with ``config seed + HELD_OUT_SEED_OFFSET`` unless told otherwise.
+HELD_OUT_SEED_OFFSET = 10_000
+EVALUATION_VERSION = 1
+
+
+# ---------------------------------------------------------------------------- discovery, loading
+def is_run_dir(path: str | Path) -> bool:
+    """Whether ``path`` is a run directory (holds ``summary.json`` or ``checkpoints/last.pt``)."""
+    path = Path(path)
+    return path.is_dir() and (
+        (path / "summary.json").is_file() or (path / CHECKPOINT_FILE).is_file()
+    )
+
+
+def find_runs(paths: Iterable[str | Path]) -> list[Path]:
+    """Run directories among ``paths``, searching directories that are not runs recursively.
+
+    So ``multirun/*/*`` works whether Hydra's sweep layout puts the runs one or two levels down.
+    Files (e.g. Hydra's ``multirun.yaml``) are skipped; duplicates are removed, order is kept.
+    """
+    found: list[Path] = []
+    for path in map(Path, paths):
+        if is_run_dir(path):
+            found.append(path)
+        elif path.is_dir():
+            found.extend(
+                sorted(
+                    p.parent
+                    for p in path.rglob("summary.json")
+                    if ".hydra" not in p.parts and is_run_dir(p.parent)
+                )
+            )
+    unique, seen = [], set()
+    for path in found:
+        key = path.resolve()
+        if key not in seen:
+            seen.add(key)
+            unique.append(path)
+    return unique
+
+
+def _load_config(path: Path) -> dict:
+    if not path.is_file():
+        return {}
+    try:
+        from omegaconf import OmegaConf
+
+        config = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except ImportError:  # pragma: no cover - omegaconf ships with the examples extra
+        import yaml
+
+        config = yaml.safe_load(path.read_text())
+    return config or {}
+
+
+def load_run(run_dir: str | Path) -> dict:
+    """``{"dir", "config", "summary", "evaluation", "heatmap"}`` of a run directory.
+
+    Missing files give empty dicts (``evaluation`` / ``heatmap``: ``None``).
+    """
+    run_dir = Path(run_dir)
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    evaluation, heatmap = load_evaluation(run_dir)
+    return {
+        "dir": run_dir,
+        "config": _load_config(run_dir / "config.yaml"),
+        "summary": summary,
+        "evaluation": evaluation,
+        "heatmap": heatmap,
+    }
+
+
+def load_evaluation(run_dir: str | Path) -> tuple[dict | None, np.ndarray | None]:
+    """The cached ``evaluation.json`` and heatmap of a run, or ``(None, None)``."""
+    run_dir = Path(run_dir)
+    path = run_dir / EVALUATION_FILE
+    if not path.is_file():
+        return None, None
+    evaluation = json.loads(path.read_text())
+    heatmap_path = run_dir / HEATMAP_FILE
+    heatmap = np.load(heatmap_path) if heatmap_path.is_file() else None
+    return evaluation, heatmap
+
+
+def run_fields(run: dict) -> dict:
+    """The fields runs are grouped by: algo, env, obs, seed, imagination_horizon, linn_depth.
+
+    Read from ``summary.json`` first, then ``config.yaml`` (``linn.depth``), else ``None``.
+    """
+    summary, config = run.get("summary") or {}, run.get("config") or {}
+    linn = config.get("linn") or {}
+    fields = {}
+    for name in ("algo", "env", "obs", "seed", "imagination_horizon"):
+        fields[name] = summary.get(name, config.get(name))
+    fields["linn_depth"] = summary.get("linn_depth", linn.get("depth"))
+    return fields
+
+
+# ---------------------------------------------------------------------------- evaluation
+def _env_kwargs(env_info: dict) -> dict:
+    from torchrl_dmwm.envs import make_env
+
+    accepted = set(inspect.signature(make_env).parameters) - {"name", "seed", "device"}
+    return {k: v for k, v in env_info.items() if k in accepted and v is not None}
+
+
+def _stamp(path: Path) -> dict:
+    stat = path.stat()
+    return {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    *,
+    n_episodes: int = 10,
+    horizons: Sequence[int] = DEFAULT_HORIZONS,
+    starts_per_episode: int = 10,
+    context: int = 5,
+    open_loop_horizon: int = 50,
+    seed: int | None = None,
+    force: bool = False,
+) -> dict:
+    """Evaluate a run's last checkpoint on held-out episodes; cache the results in the run dir.
+
+    Loads ``checkpoints/last.pt``, rebuilds the agent (:meth:`DMWMAgent.from_checkpoint`) and
+    the env (:func:`~torchrl_dmwm.envs.make_env` with the checkpoint's ``env`` entries, seeded
+    with ``seed``, default ``config seed + HELD_OUT_SEED_OFFSET``), collects ``n_episodes``
+    deterministic episodes and computes :func:`consistency_per_episode`,
+    :func:`open_loop_error` (its horizon clipped to the episode length minus ``context``),
+    :func:`regulariser_satisfaction`, :func:`global_chain_diagnostic` on the posterior
+    features, and :func:`logic_heatmap`. Results go to ``RUN_DIR/evaluation.json`` and
+    ``RUN_DIR/evaluation_heatmap.npy``; a later call with the same arguments and an unchanged
+    checkpoint reads them back instead of recomputing (``force=True`` recomputes).
+
+    Args:
+        run_dir: the run directory.
+
+    Keyword Args:
+        n_episodes: held-out episodes (the paper uses 100).
+        horizons: imagination horizons of the consistency table.
+        starts_per_episode: imagination starts per episode.
+        context: filtered steps before the open-loop prediction.
+        open_loop_horizon: open-loop prediction steps.
+        seed: seed of the evaluation env.
+        force: recompute even if a matching cache exists.
+
+    Returns:
+        The ``evaluation.json`` dict, plus ``"heatmap"``: the ``[α, α]`` numpy array (or
+        ``None`` for a depth-0 LINN).
+
+    Raises:
+        FileNotFoundError: if the run has no ``checkpoints/last.pt``.
+    """
+    from torchrl_dmwm.agent import DMWMAgent
+    from torchrl_dmwm.envs import make_env
+    from torchrl_dmwm.modules.policy import make_policy
+
+    run_dir = Path(run_dir)
+    checkpoint_path = run_dir / CHECKPOINT_FILE
+    if not checkpoint_path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no {CHECKPOINT_FILE}.")
+    run = load_run(run_dir)
+    fields = run_fields(run)
+    if seed is None:
+        seed = int(fields["seed"] or 0) + HELD_OUT_SEED_OFFSET
+    params = {
+        "n_episodes": int(n_episodes),
+        "horizons": sorted({int(h) for h in horizons}),
+        "starts_per_episode": int(starts_per_episode),
+        "context": int(context),
+        "open_loop_horizon": int(open_loop_horizon),
+        "seed": int(seed),
+    }
+    stamp = _stamp(checkpoint_path)
+    cached = run["evaluation"]
+    if (
+        not force
+        and cached is not None
+        and cached.get("version") == EVALUATION_VERSION
+        and cached.get("params") == params
+        and cached.get("checkpoint") == stamp
+    ):
+        return {**cached, "heatmap": run["heatmap"]}
+
+    start_time = time.perf_counter()
+    checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
+    agent.eval()
+    env_info = dict(checkpoint["env"])
+    env = make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
+    try:
+        policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
+        episodes = collect_episodes(env, policy, n_episodes)
+    finally:
+        env.close()
+
+    returns = episode_returns(episodes)
+    lengths = episodes.get("mask").sum(-1)
+    consistency = consistency_per_episode(
+        agent, episodes, params["horizons"], starts_per_episode=starts_per_episode, seed=seed
+    )
+    result: dict = {
+        "version": EVALUATION_VERSION,
+        "params": params,
+        "checkpoint": stamp,
+        **fields,
+        "env_info": env_info,
+        "returns": {
+            "mean": float(returns.mean()),
+            "std": float(returns.std(unbiased=False)),
+            "per_episode": returns.tolist(),
+        },
+        "episode_length": {"min": int(lengths.min()), "max": int(lengths.max())},
+        "consistency_by_horizon": {
+            str(h): {
+                "mean": float(v.mean()),
+                "std": float(v.std(unbiased=False)),
+                "per_episode": v.tolist(),
+            }
+            for h, v in consistency.items()
+        },
+    }
+    horizon = min(int(open_loop_horizon), int(lengths.max()) - int(context))
+    if horizon >= 1:
+        error = open_loop_error(agent.world_model, episodes, context=context, horizon=horizon)
+        result["open_loop"] = {
+            k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in error.items()
+        }
+    else:
+        result["open_loop"] = None
+    features, actions = posterior_transitions(agent.world_model, episodes)
+    result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
+    result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
+    heatmap = None
+    (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
+    if agent.linn.depth >= 1:
+        heatmap = logic_heatmap(agent, episodes, seed=seed).numpy()
+        np.save(run_dir / HEATMAP_FILE, heatmap)
+        result["heatmap_file"] = HEATMAP_FILE
+        result["heatmap_source"] = "imagination"
+    result["wall_time_s"] = time.perf_counter() - start_time
+    _write_json(run_dir / EVALUATION_FILE, result)
+    return {**result, "heatmap": heatmap}
