@@ -1,0 +1,35 @@
+"""The README's commands and its composition example stay true."""
+
+import re
+from pathlib import Path
+
+import torch
+
+README = Path(__file__).parent.parent / "README.md"
+CI = Path(__file__).parent.parent / ".ci" / "run"
+
+
+def code_blocks(language: str) -> list[str]:
+    return re.findall(rf"```{language}\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_ci_runs_the_readme_test_command():
+    test_command = next(b for b in code_blocks("bash") if "pytest" in b).strip()
+    assert test_command in CI.read_text()
+
+
+def test_composition_example_trains(capsys):
+    (example,) = code_blocks("python")
+    assert len(example.strip().splitlines()) <= 40
+    namespace: dict = {}
+    exec(compile(example, str(README), "exec"), namespace)
+    losses = namespace["losses"]
+    assert torch.isfinite(losses["loss_model_reco"])
+    printed = capsys.readouterr().out.strip().splitlines()
+    assert len(printed) == 4  # episodes 2..5 of 6 trained and reported
+
+
+def test_readme_main_command_names_the_example():
+    main_command = next(b for b in code_blocks("bash") if "dreamer_dmwm.py" in b)
+    script = re.search(r"python (\S+\.py)", main_command).group(1)
+    assert (README.parent / script).exists()

@@ -1,0 +1,121 @@
+"""DMWMAgent: the networks of one DMWM (or Dreamer baseline) agent, rebuildable from a checkpoint.
+
+A training run owns a world model, a LINN, an actor and a value network. ``DMWMAgent`` keeps them
+together with the keyword arguments that built them, so a checkpoint written by the example
+script can be turned back into working modules by any tool (evaluation, report, a user's
+notebook) without the script's configuration system.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import torch
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs import EnvBase
+
+from torchrl_dmwm.modules.actor_critic import make_actor, make_value
+from torchrl_dmwm.modules.logic import LINN
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+CHECKPOINT_VERSION = 1
+
+
+class DMWMAgent(nn.Module):
+    """World model, LINN, actor and value network, with the arguments that built them.
+
+    Args:
+        obs_shape: observation shape (``(3, 64, 64)`` or ``(obs_dim,)``).
+        action_low: lower bounds of the action spec (a list, one per action dim).
+        action_high: upper bounds of the action spec.
+
+    Keyword Args:
+        world_model: keyword arguments of :class:`DMWMWorldModel`.
+        linn: keyword arguments of :class:`LINN`.
+        actor: keyword arguments of :func:`make_actor` (sizes only).
+        value: keyword arguments of :func:`make_value` (sizes only).
+    """
+
+    def __init__(
+        self,
+        obs_shape,
+        action_low,
+        action_high,
+        *,
+        world_model: dict | None = None,
+        linn: dict | None = None,
+        actor: dict | None = None,
+        value: dict | None = None,
+    ):
+        super().__init__()
+        obs_shape = [int(s) for s in obs_shape]
+        action_low = [float(x) for x in torch.as_tensor(action_low).flatten()]
+        action_high = [float(x) for x in torch.as_tensor(action_high).flatten()]
+        if len(action_low) != len(action_high):
+            raise ValueError("action_low and action_high must have the same length.")
+        self.init_kwargs = copy.deepcopy(
+            {
+                "obs_shape": obs_shape,
+                "action_low": action_low,
+                "action_high": action_high,
+                "world_model": dict(world_model or {}),
+                "linn": dict(linn or {}),
+                "actor": dict(actor or {}),
+                "value": dict(value or {}),
+            }
+        )
+        action_dim = len(action_low)
+        self.action_spec = Bounded(
+            torch.tensor(action_low), torch.tensor(action_high), (action_dim,)
+        )
+        self.world_model = DMWMWorldModel(obs_shape, action_dim, **self.init_kwargs["world_model"])
+        sizes = {"state_dim": self.world_model.state_dim, "belief_dim": self.world_model.belief_dim}
+        self.linn = LINN(self.world_model.feature_dim, action_dim, **self.init_kwargs["linn"])
+        self.actor = make_actor(self.action_spec, **sizes, **self.init_kwargs["actor"])
+        self.value = make_value(**sizes, **self.init_kwargs["value"])
+
+    @classmethod
+    def from_env(cls, env: EnvBase, **kwargs) -> DMWMAgent:
+        """Build an agent whose observation and action sizes are read from ``env``'s specs."""
+        observation_spec = env.observation_spec
+        obs_key = (kwargs.get("world_model") or {}).get("obs_key")
+        if obs_key is None:
+            obs_key = "pixels" if "pixels" in observation_spec.keys() else "observation"
+        obs_shape = observation_spec[obs_key].shape[len(env.batch_size) :]
+        spec = env.action_spec
+        if not isinstance(spec, Bounded):
+            raise TypeError(f"DMWM needs a bounded continuous action spec, got {type(spec)}.")
+        low = spec.space.low.reshape(-1, spec.shape[-1])[0]
+        high = spec.space.high.reshape(-1, spec.shape[-1])[0]
+        return cls(obs_shape, low, high, **kwargs)
+
+    def checkpoint(self) -> dict:
+        """Constructor arguments and weights, as a plain dict for ``torch.save``."""
+        return {
+            "version": CHECKPOINT_VERSION,
+            "init_kwargs": copy.deepcopy(self.init_kwargs),
+            "state_dict": self.state_dict(),
+        }
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: dict | str | Path) -> DMWMAgent:
+        """Rebuild an agent from :meth:`checkpoint`'s dict or a file holding it (key ``agent``).
+
+        Raises:
+            ValueError: if the checkpoint was written by an incompatible version.
+        """
+        if not isinstance(checkpoint, dict):
+            checkpoint = torch.load(checkpoint, map_location="cpu", weights_only=False)["agent"]
+        if checkpoint.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(
+                f"agent checkpoint version {checkpoint.get('version')!r} is not supported "
+                f"(expected {CHECKPOINT_VERSION})."
+            )
+        kwargs = copy.deepcopy(checkpoint["init_kwargs"])
+        agent = cls(
+            kwargs.pop("obs_shape"), kwargs.pop("action_low"), kwargs.pop("action_high"), **kwargs
+        )
+        agent.load_state_dict(checkpoint["state_dict"])
+        return agent
