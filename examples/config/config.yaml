@@ -1,0 +1,14 @@
+# Entry config of examples/dreamer_dmwm.py: the typed schema, a preset, then command-line overrides.
+defaults:
+  - train_schema
+  - preset: cpu
+  - _self_
+
+hydra:
+  run:
+    dir: runs/${env}/${algo}/seed${seed}_${now:%Y%m%d-%H%M%S}
+  sweep:
+    dir: multirun/${now:%Y%m%d-%H%M%S}
+    subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  job:
+    chdir: false

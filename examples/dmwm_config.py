@@ -1,0 +1,110 @@
+"""Typed configuration of ``dreamer_dmwm.py`` (Hydra structured configs).
+
+The defaults here are the paper's (Table 3); the presets in ``config/preset/`` switch many values
+at once: ``cpu`` (the default, a state-based run that finishes in about half an hour on 2 CPU
+cores) and ``paper`` (pixels, Table 3). Every field can be overridden from the command line,
+e.g. ``python examples/dreamer_dmwm.py env=walker-walk algo=dreamer linn.depth=10``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from hydra.core.config_store import ConfigStore
+
+
+@dataclass
+class WorldModelConfig:
+    """RSSM-S1 sizes and optimiser (Table 3)."""
+
+    belief_dim: int = 200  # GRU belief; must equal hidden_dim (TorchRL's RSSMPrior)
+    state_dim: int = 30  # diagonal-Gaussian stochastic state
+    hidden_dim: int = 200  # RSSM, encoder/decoder MLP and head width
+    embedding_dim: int = 1024  # observation embedding (pixels: 32 * cnn_channels)
+    cnn_channels: int = 32  # conv width of the pixel encoder / decoder
+    bit_depth: int = 5  # PlaNet pixel bit depth
+    free_nats: float = 3.0  # KL free nats per (batch, time) element
+    dyn_weight: float = 1.0  # KL[sg(q) || p]
+    rep_weight: float = 1.0  # KL[q || sg(p)]
+    lr: float = 1e-3  # Adam learning rate
+    eps: float = 1e-4  # Adam epsilon
+
+
+@dataclass
+class LinnConfig:
+    """LINN-S2 sizes and optimiser (paper §2.2, DESIGN.md §2)."""
+
+    logic_dim: int = 64  # logic vector size d
+    depth: int = 30  # reasoning depth alpha
+    cross: str = "lowrank"  # AND/OR cross term: lowrank | bilinear | none
+    kappa: float = 1.0  # Sim sharpness
+    negatives: int = 0  # mismatched next states per step (0: the paper)
+    lr: float = 1e-2  # SGD learning rate
+    weight_decay: float = 1e-5  # the parameter part of Eq. 13
+
+
+@dataclass
+class FeedbackConfig:
+    """S2 -> S1 feedback weights (Eq. 15-16); ``algo=dreamer`` sets both to 0."""
+
+    posterior: float = 1.0  # -mean ln C(phi) on posterior features
+    imagination: float = 1.0  # logic loss on imagined rollouts, into the transition model
+    imagination_starts: int | None = None  # starts per batch (None: all B * L)
+
+
+@dataclass
+class ActorCriticConfig:
+    """Dreamer-v1 actor-critic in imagination (Appendix B.1)."""
+
+    actor_depth: int = 4
+    value_depth: int = 3
+    num_cells: int = 200
+    actor_lr: float = 1e-4
+    value_lr: float = 1e-4
+    eps: float = 1e-4
+    gamma: float = 0.99
+    lmbda: float = 0.95
+
+
+@dataclass
+class TrainConfig:
+    """Everything one run of Algorithm 1 needs."""
+
+    algo: str = "dmwm_ac"  # dmwm_ac | dreamer (same pipeline, S2 -> S1 feedback off)
+    env: str = "cartpole-swingup"  # a DMC task of the paper or gym:<id>
+    obs: str = "pixels"  # state | pixels
+    seed: int = 0
+    action_repeat: int | None = None  # None: the paper's per-task value
+    max_episode_steps: int | None = None  # agent steps; None: 1000 env steps / action repeat
+    image_size: int = 64
+    total_env_steps: int = 1_000_000  # env steps (after action repeat) to train for
+    seed_episodes: int = 5  # episodes with random actions before training
+    collect_interval: int = 100  # gradient steps C between two collected episodes
+    batch_size: int = 50  # B: slices per batch
+    batch_length: int = 50  # L: steps per slice (Table 3: 50; 64 in the paper preset)
+    imagination_horizon: int = 30  # H
+    exploration_noise: float = 0.3
+    replay_size: int = 1_000_000  # transitions kept
+    grad_clip: float = 100.0
+    eval_every: int = 10  # episodes between evaluations
+    eval_episodes: int = 5  # deterministic evaluation episodes (paper: 100)
+    consistency_horizons: list[int] = field(default_factory=lambda: [10, 30, 50, 100])
+    checkpoint_every: int = 10  # episodes between checkpoints
+    logger: str = "csv"  # csv | wandb | tensorboard | none
+    wandb_mode: str = "offline"  # offline unless you set online
+    video: bool = False  # record eval and imagination videos (pixels)
+    collector: str = "sync"  # sync | multi_async (several env workers)
+    num_workers: int = 2  # env workers for multi_async
+    bf16: bool = False  # bf16 autocast for world-model and actor-critic updates
+    resume: str | None = None  # a run directory to continue
+    max_updates: int | None = None  # stop after this many gradient steps (smoke runs)
+    progress: bool = True  # tqdm progress bar
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    linn: LinnConfig = field(default_factory=LinnConfig)
+    feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    actor_critic: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+
+
+def register_configs() -> None:
+    """Register the schema so the YAML presets are type-checked against it."""
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)

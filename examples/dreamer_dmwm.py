@@ -1,0 +1,464 @@
+"""DMWM-AC: Algorithm 1 of "Dual-Mind World Models" (NeurIPS 2025) as a TorchRL training script.
+
+    python examples/dreamer_dmwm.py                        # cpu preset: state cartpole-swingup
+    python examples/dreamer_dmwm.py algo=dreamer           # the baseline: S2 -> S1 feedback off
+    python examples/dreamer_dmwm.py preset=paper env=walker-walk
+    python examples/dreamer_dmwm.py resume=runs/cartpole-swingup/dmwm_ac/seed0_...
+
+Reads top to bottom as Algorithm 1: seed episodes with random actions, then repeat { C gradient
+steps on System 1, System 2, the actor-critic in imagination and the S2 -> S1 feedback, each
+with its own optimiser; collect one episode with the exploration policy; evaluate every N
+episodes }. Everything reusable comes from ``torchrl_dmwm`` and TorchRL; the run directory holds
+``config.yaml``, ``logs/`` (TorchRL logger), ``checkpoints/last.pt``, ``replay/`` (memory-mapped
+replay buffer), ``summary.json`` and ``eval_return.png``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (torchrl.envs does)
+
+import json  # noqa: E402
+import random  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import hydra  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from torchrl.collectors import Collector, MultiAsyncCollector  # noqa: E402
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
+from torchrl.envs import StepCounter  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators  # noqa: E402
+from torchrl.record.loggers import get_logger  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from dmwm_config import register_configs  # noqa: E402
+
+from torchrl_dmwm import DMWMAgent, DMWMLoss, DMWMOptimizers, make_env, make_policy  # noqa: E402
+from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
+from torchrl_dmwm.evaluation import consistency_by_horizon  # noqa: E402
+
+register_configs()
+
+CHECKPOINT = "checkpoints/last.pt"
+REPLAY_KEYS = ["action", "is_init", ("collector", "traj_ids")]
+NEXT_KEYS = ["reward", "done", "terminated", "truncated"]
+
+
+def seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def build_env(cfg: DictConfig, seed: int):
+    return make_env(
+        cfg.env,
+        from_pixels=cfg.obs == "pixels",
+        image_size=cfg.image_size,
+        action_repeat=cfg.action_repeat,
+        seed=seed,
+        max_episode_steps=cfg.max_episode_steps,
+    )
+
+
+def episode_length(env) -> int:
+    """Agent steps of one episode: the env's ``StepCounter`` limit (or gymnasium's)."""
+    for transform in env.transform:
+        if isinstance(transform, StepCounter) and transform.max_steps is not None:
+            return transform.max_steps
+    limit = getattr(env.base_env._env.spec, "max_episode_steps", None)
+    if limit is None:
+        raise ValueError("the env has no episode limit: set max_episode_steps.")
+    return limit
+
+
+def build_agent(cfg: DictConfig, env) -> DMWMAgent:
+    wm = cfg.world_model
+    return DMWMAgent.from_env(
+        env,
+        world_model=dict(
+            belief_dim=wm.belief_dim,
+            state_dim=wm.state_dim,
+            hidden_dim=wm.hidden_dim,
+            embedding_dim=wm.embedding_dim,
+            cnn_channels=wm.cnn_channels,
+            bit_depth=wm.bit_depth,
+        ),
+        linn=dict(
+            logic_dim=cfg.linn.logic_dim,
+            depth=cfg.linn.depth,
+            cross=cfg.linn.cross,
+            kappa=cfg.linn.kappa,
+            negatives=cfg.linn.negatives,
+            seed=cfg.seed,
+        ),
+        actor=dict(depth=cfg.actor_critic.actor_depth, num_cells=cfg.actor_critic.num_cells),
+        value=dict(depth=cfg.actor_critic.value_depth, num_cells=cfg.actor_critic.num_cells),
+    )
+
+
+def build_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffer:
+    # Slices never cross an episode end; pixels stay uint8 on disk.
+    return TensorDictReplayBuffer(
+        storage=LazyMemmapStorage(cfg.replay_size, scratch_dir=run_dir / "replay" / "storage"),
+        sampler=SliceSampler(
+            slice_len=cfg.batch_length, end_key=("next", "done"), strict_length=True
+        ),
+        batch_size=cfg.batch_size * cfg.batch_length,
+    )
+
+
+def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, random_frames):
+    if cfg.collector == "multi_async":
+
+        def make_worker_env():
+            torch.set_num_threads(1)  # spinning torch threads starve the software renderer
+            return build_env(cfg, cfg.seed)
+
+        return MultiAsyncCollector(
+            [make_worker_env] * cfg.num_workers,
+            policy,
+            frames_per_batch=frames_per_episode,
+            total_frames=total_frames,
+            init_random_frames=random_frames,
+        )
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_episode,
+        total_frames=total_frames,
+        init_random_frames=random_frames,
+    )
+
+
+def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> dict:
+    """Deterministic policy for ``eval_episodes`` episodes; consistency of imagination by H."""
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        episodes = [
+            eval_env.rollout(frames_per_episode, policy, break_when_any_done=True)
+            for _ in range(cfg.eval_episodes)
+        ]
+    returns = torch.stack([ep["next", "reward"].sum() for ep in episodes])
+    length = min(ep.shape[0] for ep in episodes)
+    stacked = torch.stack([ep[:length] for ep in episodes])
+    by_h = consistency_by_horizon(agent, stacked, horizons=tuple(cfg.consistency_horizons))
+    return {
+        "return_mean": returns.mean().item(),
+        "return_std": returns.std().item() if len(returns) > 1 else 0.0,
+        "consistency": {str(h): mean for h, (mean, _) in by_h.items()},
+    }
+
+
+def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer):
+    """Write ``checkpoints/last.pt`` atomically, then refresh the replay buffer's state."""
+    path = run_dir / CHECKPOINT
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {
+        "agent": agent.checkpoint(),
+        "env": {
+            "name": cfg.env,
+            "from_pixels": cfg.obs == "pixels",
+            "action_repeat": cfg.action_repeat,
+            "image_size": cfg.image_size,
+            "max_episode_steps": cfg.max_episode_steps,
+        },
+        "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+        "counters": dict(counters),
+        "eval_history": list(eval_history),
+        "rng": {
+            "torch": torch.get_rng_state(),
+            "numpy": np.random.get_state(),
+            "random": random.getstate(),
+        },
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)  # a crash mid-write never leaves a broken last.pt
+    replay_buffer.dumps(run_dir / "replay")
+
+
+def write_summary(run_dir, cfg, counters, eval_history, wall_time):
+    returns = [e["return_mean"] for e in eval_history]
+    summary = {
+        "algo": cfg.algo,
+        "env": cfg.env,
+        "obs": cfg.obs,
+        "seed": cfg.seed,
+        "imagination_horizon": cfg.imagination_horizon,
+        "linn_depth": cfg.linn.depth,
+        "final_return": returns[-1] if returns else None,
+        "best_return": max(returns) if returns else None,
+        "env_steps": counters["env_steps"],
+        "episodes": counters["episodes"],
+        "updates": counters["updates"],
+        "replay_transitions": counters.get("replay_transitions", 0),
+        "wall_time_s": wall_time,
+        "consistency_by_horizon": eval_history[-1]["consistency"] if eval_history else {},
+        "eval_history": eval_history,
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    if eval_history:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        steps = [e["env_steps"] for e in eval_history]
+        mean = np.array(returns)
+        std = np.array([e["return_std"] for e in eval_history])
+        fig, ax = plt.subplots(figsize=(5, 3.2))
+        ax.plot(steps, mean, marker="o", label=cfg.algo)
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("eval return")
+        ax.set_title(f"{cfg.env} ({cfg.obs})")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(run_dir / "eval_return.png", dpi=100)
+        plt.close(fig)
+
+
+def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
+    """A fresh run lives in Hydra's output dir; ``resume=DIR`` reloads DIR's config and state."""
+    if cfg.resume:
+        run_dir = Path(cfg.resume)
+        if not (run_dir / CHECKPOINT).exists():
+            raise FileNotFoundError(f"resume: no {CHECKPOINT} in {run_dir}.")
+        saved = OmegaConf.load(run_dir / "config.yaml")
+        # the saved run defines the experiment; only budgets may be extended on resume
+        for key in ("total_env_steps", "max_updates", "progress"):
+            saved[key] = cfg[key]
+        saved.resume = str(run_dir)
+        state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+        return saved, run_dir, state
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return cfg, run_dir, None
+
+
+def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
+    if cfg.algo not in ("dmwm_ac", "dreamer"):
+        raise ValueError(f"algo must be dmwm_ac or dreamer, got {cfg.algo!r}.")
+    if cfg.obs not in ("state", "pixels"):
+        raise ValueError(f"obs must be state or pixels, got {cfg.obs!r}.")
+    OmegaConf.save(cfg, run_dir / "config.yaml")
+    seed_everything(cfg.seed)
+
+    # Environments and networks.
+    train_env = build_env(cfg, cfg.seed)
+    eval_env = build_env(cfg, cfg.seed + 1_000)  # the report evaluates on seed + 10_000
+    agent = build_agent(cfg, train_env)
+    policy = make_policy(
+        agent.world_model,
+        agent.actor,
+        train_env.action_spec,
+        exploration_noise=cfg.exploration_noise,
+    )
+    train_env.append_transform(policy.make_tensordict_primer())
+    eval_env.append_transform(policy.make_tensordict_primer())
+    action_repeat = cfg.action_repeat or default_action_repeat(cfg.env)
+    frames_per_episode = episode_length(train_env)
+
+    # Losses: System 1 + System 2 + feedback (DMWMLoss), actor and value in imagination (TorchRL).
+    dmwm = cfg.algo == "dmwm_ac"
+    model_loss = DMWMLoss(
+        agent.world_model,
+        agent.linn,
+        free_nats=cfg.world_model.free_nats,
+        dyn_weight=cfg.world_model.dyn_weight,
+        rep_weight=cfg.world_model.rep_weight,
+        feedback_posterior_weight=cfg.feedback.posterior if dmwm else 0.0,
+        feedback_imagination_weight=cfg.feedback.imagination if dmwm else 0.0,
+        imagination_horizon=cfg.imagination_horizon,
+        imagination_starts=cfg.feedback.imagination_starts,
+        actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
+    )
+    imagination_env = DMWMImaginationEnv(agent.world_model)
+    actor_loss = DreamerActorLoss(
+        agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
+    )
+    actor_loss.make_value_estimator(
+        ValueEstimators.TDLambda, gamma=cfg.actor_critic.gamma, lmbda=cfg.actor_critic.lmbda
+    )
+    value_loss = DreamerValueLoss(agent.value, gamma=cfg.actor_critic.gamma)
+
+    # One optimiser per part (Algorithm 1).
+    model_optim = DMWMOptimizers(
+        model_loss,
+        model_lr=cfg.world_model.lr,
+        model_eps=cfg.world_model.eps,
+        logic_lr=cfg.linn.lr,
+        logic_weight_decay=cfg.linn.weight_decay,
+        transition_lr=cfg.world_model.lr,
+        transition_eps=cfg.world_model.eps,
+        grad_clip=cfg.grad_clip,
+    )
+    ac = cfg.actor_critic
+    actor_optim = torch.optim.Adam(agent.actor.parameters(), lr=ac.actor_lr, eps=ac.eps)
+    value_optim = torch.optim.Adam(agent.value.parameters(), lr=ac.value_lr, eps=ac.eps)
+    optimizers = {"model": model_optim, "actor": actor_optim, "value": value_optim}
+
+    replay_buffer = build_replay_buffer(cfg, run_dir)
+    counters = {"env_steps": 0, "episodes": 0, "updates": 0, "wall_time_s": 0.0}
+    eval_history: list[dict] = []
+    if state is not None:  # resume: networks, optimisers, counters, RNG, replay data
+        agent.load_state_dict(DMWMAgent.from_checkpoint(state["agent"]).state_dict())
+        for name, opt in optimizers.items():
+            opt.load_state_dict(state["optimizers"][name])
+        counters.update(state["counters"])
+        eval_history = list(state["eval_history"])
+        torch.set_rng_state(state["rng"]["torch"])
+        np.random.set_state(state["rng"]["numpy"])
+        random.setstate(state["rng"]["random"])
+        replay_buffer.loads(run_dir / "replay")
+
+    logger = None
+    if cfg.logger != "none":
+        logger = get_logger(
+            cfg.logger,
+            logger_name=str(run_dir),
+            experiment_name="logs",
+            wandb_kwargs={"mode": cfg.wandb_mode, "project": "torchrl_dmwm", "config": dict(cfg)},
+        )
+
+    def log(metrics: dict) -> None:
+        if logger is not None:
+            for name, value in metrics.items():
+                logger.log_scalar(name, float(value), step=counters["env_steps"])
+
+    remaining = max(cfg.total_env_steps - counters["env_steps"], 0) // action_repeat
+    remaining_episodes = max(-(-remaining // frames_per_episode), 1)
+    random_frames = max(cfg.seed_episodes - counters["episodes"], 0) * frames_per_episode
+    collector = build_collector(
+        cfg,
+        train_env,
+        policy,
+        frames_per_episode=frames_per_episode,
+        total_frames=remaining_episodes * frames_per_episode,
+        random_frames=random_frames,
+    )
+    keep = REPLAY_KEYS + [("next", k) for k in NEXT_KEYS + [agent.world_model.obs_key]]
+
+    def update() -> dict:
+        """One gradient step of every part: S1 + S2 + feedback, then actor and value."""
+        batch = replay_buffer.sample().reshape(cfg.batch_size, cfg.batch_length)
+        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
+            losses = model_loss(batch)
+        grad_norms = model_optim.step(losses)
+        starts = batch.get("next").select("state", "belief").reshape(-1)
+        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
+            actor_td, imagined = actor_loss(starts)
+        actor_optim.zero_grad(set_to_none=True)
+        actor_td["loss_actor"].backward()
+        grad_norms["actor"] = torch.nn.utils.clip_grad_norm_(
+            agent.actor.parameters(), cfg.grad_clip
+        ).item()
+        actor_optim.step()
+        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
+            value_td, _ = value_loss(imagined)
+        value_optim.zero_grad(set_to_none=True)
+        value_td["loss_value"].backward()
+        grad_norms["value"] = torch.nn.utils.clip_grad_norm_(
+            agent.value.parameters(), cfg.grad_clip
+        ).item()
+        value_optim.step()
+        metrics = {f"train/{k}": v.item() for k, v in losses.items()}
+        metrics["train/loss_actor"] = actor_td["loss_actor"].item()
+        metrics["train/loss_value"] = value_td["loss_value"].item()
+        metrics.update({f"train/grad_norm_{k}": v for k, v in grad_norms.items()})
+        return metrics
+
+    progress = None
+    if cfg.progress:
+        from tqdm import tqdm
+
+        progress = tqdm(total=cfg.total_env_steps, initial=counters["env_steps"], unit="step")
+    start_time = time.time()
+    previous_wall_time = counters.get("wall_time_s", 0.0)
+    last_return, last_loss = float("nan"), float("nan")
+    for data in collector:
+        counters["episodes"] += 1
+        counters["env_steps"] += data.numel() * action_repeat
+        replay_buffer.extend(data.select(*keep))
+        counters["replay_transitions"] = len(replay_buffer)
+        done = data["next", "done"].squeeze(-1)
+        last_return = data["next", "episode_reward"][done].mean().item()
+        log({"train/episode_return": last_return, "train/episodes": counters["episodes"]})
+
+        if counters["episodes"] >= cfg.seed_episodes:
+            update_start = time.time()
+            for _ in range(cfg.collect_interval):
+                metrics = update()
+                counters["updates"] += 1
+                if cfg.max_updates is not None and counters["updates"] >= cfg.max_updates:
+                    break
+            update_time = time.time() - update_start
+            metrics["train/update_time_s"] = update_time / cfg.collect_interval
+            metrics["train/env_steps_per_s"] = counters["env_steps"] / (time.time() - start_time)
+            last_loss = metrics["train/loss_model_reco"]
+            log(metrics)
+            collector.update_policy_weights_()
+
+        if counters["episodes"] % cfg.eval_every == 0:
+            result = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
+            result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
+            eval_history.append(result)
+            log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
+            log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
+        counters["wall_time_s"] = previous_wall_time + time.time() - start_time
+        if counters["episodes"] % cfg.checkpoint_every == 0:
+            save_checkpoint(
+                run_dir,
+                agent=agent,
+                optimizers=optimizers,
+                counters=counters,
+                eval_history=eval_history,
+                cfg=cfg,
+                replay_buffer=replay_buffer,
+            )
+        if progress is not None:
+            progress.update(data.numel() * action_repeat)
+            progress.set_postfix(ret=f"{last_return:.1f}", reco=f"{last_loss:.3f}")
+        budget_spent = counters["env_steps"] >= cfg.total_env_steps
+        if budget_spent or (cfg.max_updates is not None and counters["updates"] >= cfg.max_updates):
+            break
+    collector.shutdown()
+    if progress is not None:
+        progress.close()
+
+    if not eval_history or eval_history[-1]["episodes"] != counters["episodes"]:
+        result = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
+        result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
+        eval_history.append(result)
+        log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
+    counters["wall_time_s"] = previous_wall_time + time.time() - start_time
+    save_checkpoint(
+        run_dir,
+        agent=agent,
+        optimizers=optimizers,
+        counters=counters,
+        eval_history=eval_history,
+        cfg=cfg,
+        replay_buffer=replay_buffer,
+    )
+    write_summary(run_dir, cfg, counters, eval_history, counters["wall_time_s"])
+    return {"run_dir": str(run_dir), **counters, "final_return": eval_history[-1]["return_mean"]}
+
+
+@hydra.main(config_path="config", config_name="config", version_base=None)
+def main(cfg: DictConfig) -> None:
+    cfg, run_dir, state = resolve_run(cfg)
+    result = train(cfg, run_dir, state)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

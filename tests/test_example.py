@@ -1,0 +1,97 @@
+"""Smoke runs of examples/dreamer_dmwm.py (TorchRL's sota-implementation style)."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).parent.parent / "examples" / "dreamer_dmwm.py"
+TINY = [
+    "seed_episodes=1",
+    "collect_interval=1",
+    "max_updates=2",
+    "total_env_steps=100000",
+    "max_episode_steps=12",
+    "batch_size=2",
+    "batch_length=8",
+    "imagination_horizon=4",
+    "eval_every=2",
+    "eval_episodes=1",
+    "checkpoint_every=1",
+    "consistency_horizons=[3,6]",
+    "world_model.belief_dim=16",
+    "world_model.hidden_dim=16",
+    "world_model.state_dim=4",
+    "world_model.embedding_dim=16",
+    "linn.depth=2",
+    "linn.logic_dim=8",
+    "actor_critic.num_cells=16",
+    "replay_size=1000",
+    "progress=false",
+    "logger=csv",
+]
+
+
+def run(args, cwd):
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def check_run_dir(run_dir: Path, algo: str):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["algo"] == algo
+    assert summary["updates"] == 2
+    assert math.isfinite(summary["final_return"])
+    assert all(math.isfinite(v) for v in summary["consistency_by_horizon"].values())
+    assert set(summary["consistency_by_horizon"]) == {"3", "6"}
+    ckpt = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    assert ckpt["counters"]["updates"] == 2
+    for tensor in ckpt["agent"]["state_dict"].values():
+        assert torch.isfinite(tensor).all()
+    scalars = run_dir / "logs" / "scalars"
+    for name in ["train/loss_model_reco", "train/loss_logic", "eval/return"]:
+        lines = (scalars / f"{name}.csv").read_text().strip().splitlines()
+        assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
+    assert (run_dir / "eval_return.png").stat().st_size > 0
+    return summary, ckpt
+
+
+@pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
+def test_state_smoke_run_and_resume(tmp_path, algo):
+    run_dir = tmp_path / "run"
+    run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
+    summary, ckpt = check_run_dir(run_dir, algo)
+    scalars = run_dir / "logs" / "scalars" / "train"
+    feedback = (scalars / "loss_feedback_posterior.csv").read_text().splitlines()
+    values = [float(line.split(",")[-1]) for line in feedback]
+    assert (all(v == 0 for v in values)) == (algo == "dreamer")
+    if algo == "dreamer":
+        return
+    # resume: one more iteration, counters continue, replay data reattached
+    run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
+    resumed = json.loads((run_dir / "summary.json").read_text())
+    assert resumed["updates"] == 3
+    assert resumed["episodes"] == summary["episodes"] + 1
+    assert resumed["env_steps"] > summary["env_steps"]
+    assert resumed["replay_transitions"] == summary["replay_transitions"] + 12
+    assert len(resumed["eval_history"]) >= len(summary["eval_history"])
+
+
+@pytest.mark.pixels
+def test_pixel_smoke_run(tmp_path):
+    run_dir = tmp_path / "run"
+    pixels = ["obs=pixels", "world_model.cnn_channels=4", "world_model.embedding_dim=128"]
+    tiny = [a for a in TINY if not a.startswith("world_model.embedding_dim")]
+    run([f"hydra.run.dir={run_dir}", *tiny, *pixels], tmp_path)
+    check_run_dir(run_dir, "dmwm_ac")
