@@ -52,12 +52,14 @@ NEXT_KEYS = ["reward", "done", "terminated", "truncated"]
 
 
 def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and random."""
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
 
 
 def build_env(cfg: DictConfig, seed: int):
+    """The task of ``cfg`` with the project's transforms (action repeat inside the env)."""
     return make_env(
         cfg.env,
         from_pixels=cfg.obs == "pixels",
@@ -80,6 +82,7 @@ def episode_length(env) -> int:
 
 
 def build_agent(cfg: DictConfig, env) -> DMWMAgent:
+    """World model, LINN, actor and value at the sizes of ``cfg``."""
     wm = cfg.world_model
     return DMWMAgent.from_env(
         env,
@@ -105,7 +108,7 @@ def build_agent(cfg: DictConfig, env) -> DMWMAgent:
 
 
 def build_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffer:
-    # Slices never cross an episode end; pixels stay uint8 on disk.
+    """Memory-mapped buffer in the run dir; slices never cross an episode end, pixels uint8."""
     return TensorDictReplayBuffer(
         storage=LazyMemmapStorage(cfg.replay_size, scratch_dir=run_dir / "replay" / "storage"),
         sampler=SliceSampler(
@@ -116,6 +119,7 @@ def build_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffe
 
 
 def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, random_frames):
+    """One episode per batch; random actions for the seed episodes (Algorithm 1)."""
     if cfg.collector == "multi_async":
 
         def make_worker_env():
@@ -186,6 +190,7 @@ def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, 
 
 
 def write_summary(run_dir, cfg, counters, eval_history, wall_time):
+    """``summary.json`` and the eval-return plot ``eval_return.png``."""
     returns = [e["return_mean"] for e in eval_history]
     summary = {
         "algo": cfg.algo,
@@ -245,6 +250,7 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
 
 
 def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
+    """Algorithm 1: seed episodes, then gradient steps, collection and evaluation."""
     if cfg.algo not in ("dmwm_ac", "dreamer"):
         raise ValueError(f"algo must be dmwm_ac or dreamer, got {cfg.algo!r}.")
     if cfg.obs not in ("state", "pixels"):
@@ -455,6 +461,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 
 @hydra.main(config_path="config", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
+    """Hydra entry point."""
     cfg, run_dir, state = resolve_run(cfg)
     result = train(cfg, run_dir, state)
     print(json.dumps(result))
