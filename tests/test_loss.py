@@ -200,7 +200,16 @@ class TestLossTerms:
         for key in out.keys():
             if key.startswith("loss_"):
                 assert out[key] == 0, key
-        assert out["consistency_posterior"] > 0  # S2 still measured
+        assert "loss_logic" not in out.keys()  # LINN not evaluated at all
+        assert "loss_feedback_imagination" not in out.keys()
+
+    def test_baseline_still_trains_and_measures_linn(self):
+        loss, *_ = make_loss(feedback_posterior_weight=0.0, feedback_imagination_weight=0.0)
+        out = loss(make_batch())
+        assert out["loss_logic"] > 0
+        assert out["loss_feedback_posterior"] == 0
+        assert 0 < out["consistency_posterior"] < 1
+        assert "loss_feedback_imagination" not in out.keys()
 
     def test_free_nats_clamp(self):
         loss, wm, *_ = make_loss(free_nats=1e4)

@@ -47,33 +47,64 @@ class PixelEncoder(nn.Module):
         bit_depth: bits kept by :func:`preprocess_pixels`.
         channels: width of the first convolution (Dreamer-v1: 32, giving a 1024 embedding).
         in_channels: image channels.
+        channels_last: run the convolutions in NHWC memory layout (faster under bf16
+            autocast on CPUs with AMX; same values).
 
     Returns (forward):
         ``(embedding, target)``: the ``[..., 1024]`` embedding and the preprocessed image that
         the decoder must reconstruct.
     """
 
-    def __init__(self, *, bit_depth: int = 5, channels: int = 32, in_channels: int = 3):
+    def __init__(
+        self,
+        *,
+        bit_depth: int = 5,
+        channels: int = 32,
+        in_channels: int = 3,
+        channels_last: bool = True,
+    ):
         super().__init__()
         self.bit_depth = bit_depth
+        self.channels_last = channels_last
         self.encoder = ObsEncoder(channels=channels, in_channels=in_channels)
 
     def forward(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         target = preprocess_pixels(pixels, self.bit_depth, noise=self.training)
-        return self.encoder(target), target
+        images = target.reshape(-1, *target.shape[-3:])
+        if self.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        embedding = self.encoder(images)
+        return embedding.reshape(*target.shape[:-3], -1), target
 
 
 class PixelDecoder(nn.Module):
-    """TorchRL's Dreamer-v1 transposed-convolution decoder from ``cat(state, belief)``."""
+    """TorchRL's Dreamer-v1 transposed-convolution decoder from ``cat(state, belief)``.
 
-    def __init__(self, *, latent_dim: int, channels: int = 32, out_channels: int = 3):
+    With ``channels_last`` the transposed convolutions run in NHWC memory layout (faster under
+    bf16 autocast on CPUs with AMX); the output is returned contiguous, in NCHW.
+    """
+
+    def __init__(
+        self,
+        *,
+        latent_dim: int,
+        channels: int = 32,
+        out_channels: int = 3,
+        channels_last: bool = True,
+    ):
         super().__init__()
+        self.channels_last = channels_last
         self.decoder = ObsDecoder(
             channels=channels, latent_dim=latent_dim, out_channels=out_channels
         )
 
     def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
-        return self.decoder(state, belief)
+        if not self.channels_last:
+            return self.decoder(state, belief)
+        latent = self.decoder.state_to_latent(torch.cat([state, belief], dim=-1))
+        images = latent.reshape(-1, latent.shape[-1], 1, 1)
+        images = self.decoder.decoder(images.contiguous(memory_format=torch.channels_last))
+        return images.contiguous().reshape(*latent.shape[:-1], *images.shape[-3:])
 
 
 class VectorEncoder(nn.Module):

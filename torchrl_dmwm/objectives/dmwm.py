@@ -60,8 +60,9 @@ class DMWMLoss(LossModule):
     The detached posterior ``("next", "state")`` / ``("next", "belief")`` are written back into
     the input batch: they are the imagination starts of TorchRL's ``DreamerActorLoss``.
 
-    With every logic weight at 0 it is the Dreamer baseline; LINN is still trained on the same
-    data (``logic_weight`` scales S2's own loss), so its consistency can be compared.
+    With both feedback weights at 0 it is the Dreamer baseline, while LINN is still trained on
+    the same data (``logic_weight`` scales S2's own loss), so its consistency can be compared;
+    with ``logic_weight`` at 0 too, LINN is not evaluated at all (plain Dreamer-v1 cost).
 
     The LINN terms read transitions ``(features_t, action_{t+1}) → features_{t+1}`` along the
     slice, so a slice must not cross an episode boundary (TorchRL's ``SliceSampler`` guarantees
@@ -218,6 +219,18 @@ class DMWMLoss(LossModule):
             observation=obs, observation_target=f"{obs}_target", reco_observation=f"reco_{obs}"
         )
 
+    @property
+    def uses_linn(self) -> bool:
+        """``False`` when every logic weight is 0: LINN is then not evaluated at all."""
+        return any(
+            w != 0
+            for w in (
+                self.logic_weight,
+                self.feedback_posterior_weight,
+                self.feedback_imagination_weight,
+            )
+        )
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
@@ -242,10 +255,11 @@ class DMWMLoss(LossModule):
             tensordict.set(_next(key), data.get(_next(key)).detach())
         out = {}
         out.update(self._model_losses(data, true_reward))
-        features = data.get(_next(keys.features))
-        actions = data.get(keys.action)[..., 1:, :]
-        out.update(self._logic_losses(features, actions))
-        if self.actor is not None:
+        if self.uses_linn:
+            features = data.get(_next(keys.features))
+            actions = data.get(keys.action)[..., 1:, :]
+            out.update(self._logic_losses(features, actions))
+        if self.actor is not None and self.feedback_imagination_weight != 0:
             out.update(self._imagination_feedback(data))
         result = TensorDict(out, [])
         if self.check_finite:
