@@ -1,0 +1,95 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_dmwm import DMWMWorldModel, make_env, make_policy
+from torchrl_dmwm.envs import DMWMImaginationEnv
+from torchrl_dmwm.planners import GradMPCPlanner
+
+SIZES = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=16)
+
+
+def make_planner(**kwargs):
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    env = DMWMImaginationEnv(wm)
+    kwargs.setdefault("num_candidates", 32)
+    kwargs.setdefault("planning_horizon", 5)
+    kwargs.setdefault("optim_steps", 8)
+    return GradMPCPlanner(env, **kwargs), wm
+
+
+def starts(n=3):
+    return TensorDict({"state": torch.randn(n, 4), "belief": torch.randn(n, 16).tanh()}, [n])
+
+
+class TestGradMPC:
+    def test_action_shape_bounds_and_no_parameter_grads(self):
+        planner, wm = make_planner()
+        out = planner(starts())
+        assert out["action"].shape == (3, 1)
+        assert out["action"].abs().max() <= 1
+        assert all(p.grad is None for p in wm.parameters())
+
+    def test_gradient_ascent_improves_the_imagined_return(self):
+        torch.manual_seed(0)
+        planner, _ = make_planner(optim_steps=0, warm_start=False, step_sizes=(0.5,))
+        td = starts(4)
+        torch.manual_seed(1)
+        planner(td)
+        no_steps = planner.imagined_return(td["state"], td["belief"], planner._plan)
+        planner.optim_steps = 30
+        torch.manual_seed(1)
+        planner(td)
+        optimised = planner.imagined_return(td["state"], td["belief"], planner._plan)
+        assert (optimised > no_steps).all(), (no_steps, optimised)
+
+    def test_best_candidate_is_taken(self):
+        planner, _ = make_planner(optim_steps=0, warm_start=False)
+        td = starts(2)
+        torch.manual_seed(4)
+        action = planner(td)["action"]
+        torch.testing.assert_close(action, planner._plan[..., 0, :])
+        torch.manual_seed(4)  # the same draws the planner made
+        candidates = (0.3 * torch.randn(2, 32, 5, 1)).clamp(-1, 1)
+        returns = planner.imagined_return(
+            td["state"].unsqueeze(1).expand(2, 32, 4),
+            td["belief"].unsqueeze(1).expand(2, 32, 16),
+            candidates,
+        )
+        best = returns.argmax(-1)
+        torch.testing.assert_close(planner._plan, candidates[torch.arange(2), best])
+
+    def test_step_size_schedule(self):
+        planner, _ = make_planner(optim_steps=40)
+        sizes = [planner.step_size(i) for i in range(40)]
+        assert sizes[:10] == [0.1] * 10 and sizes[10:20] == [0.01] * 10
+        assert sizes[20:30] == [0.005] * 10 and sizes[30:] == [0.0001] * 10
+
+    def test_warm_start_shifts_and_resets_at_episode_start(self):
+        planner, _ = make_planner(optim_steps=0, init_std=0.0)
+        td = starts(2)
+        planner._plan = torch.linspace(-0.8, 0.8, 5).reshape(1, 5, 1).expand(2, 5, 1).clone()
+        td["is_init"] = torch.tensor([[False], [True]])
+        planner(td)
+        expected = torch.linspace(-0.8, 0.8, 5)[1:]
+        torch.testing.assert_close(planner._plan[0, :4, 0], expected)
+        torch.testing.assert_close(planner._plan[1, :, 0], torch.zeros(5))
+
+    def test_missing_key_raises(self):
+        planner, _ = make_planner()
+        with pytest.raises(KeyError, match="belief"):
+            planner.planning(starts().exclude("belief"))
+
+    def test_runs_as_the_acting_policy_on_the_real_env(self):
+        env = make_env("cartpole-swingup", max_episode_steps=4, seed=0)
+        wm = DMWMWorldModel.from_env(env, **SIZES)
+        planner = GradMPCPlanner(
+            DMWMImaginationEnv(wm), num_candidates=8, planning_horizon=3, optim_steps=2
+        )
+        policy = make_policy(wm, planner, env.action_spec, exploration_noise=0.0)
+        env.append_transform(policy.make_tensordict_primer())
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(4, policy)
+        assert rollout["action"].shape == (4, 1)
+        assert (rollout["belief"][1:].abs().sum(-1) > 0).all()

@@ -1,0 +1,149 @@
+"""GradMPCPlanner: DMWM-GD, gradient-based MPC in the world model (Appendix B.2, Algorithm 2).
+
+``J`` candidate action sequences of length ``H`` are sampled around the previous plan (shifted
+by one step: warm start), imagined through the world model's prior, scored by their predicted
+return, and improved by ``I`` steps of gradient **ascent** on that return with a piecewise step
+size (Table 3: 0.1 → 0.01 → 0.005 → 0.0001). The first action of the best candidate is taken.
+The paper writes the update as ``a ← a − η∇R`` while maximising ``R``; the ascent direction is
+used here (DESIGN.md §2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.modules.planners import MPCPlannerBase
+
+from torchrl_dmwm.envs.imagination import DMWMImaginationEnv
+
+
+class GradMPCPlanner(MPCPlannerBase):
+    """Gradient-based MPC planner over a :class:`DMWMImaginationEnv` (DMWM-GD).
+
+    Reads the current posterior ``"state"`` / ``"belief"`` (e.g. inside
+    :func:`~torchrl_dmwm.modules.make_policy`, which filters the observation first) and writes
+    ``"action"``. The imagined rollout runs on plain tensors through the env's prior and reward
+    head (prior means: the return is a smooth function of the actions); an optional value
+    network bootstraps the return at the horizon.
+
+    Args:
+        env: the imagination env of the world model to plan in.
+
+    Keyword Args:
+        planning_horizon: ``H``, imagined steps per candidate.
+        num_candidates: ``J`` (Table 3: 1000).
+        optim_steps: ``I`` gradient iterations (Table 3: 40).
+        step_sizes: step sizes of ``I`` equal stages of the iterations (Table 3).
+        init_std: std of the candidates around the warm-start mean.
+        gamma: discount of the imagined return.
+        value: optional ``nn.Module`` ``v(state, belief)`` (e.g. the actor-critic's value MLP)
+            added as ``gamma^H v(s_H)``.
+        warm_start: sample around the previous plan shifted by one step; the plan is dropped
+            where ``"is_init"`` is set and whenever the batch shape changes.
+        action_key: where the action is written.
+
+    Examples:
+        >>> imagination = DMWMImaginationEnv(world_model)  # doctest: +SKIP
+        >>> planner = GradMPCPlanner(imagination, num_candidates=64)  # doctest: +SKIP
+        >>> policy = make_policy(world_model, planner, env.action_spec)  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        env: DMWMImaginationEnv,
+        *,
+        planning_horizon: int = 12,
+        num_candidates: int = 1000,
+        optim_steps: int = 40,
+        step_sizes: Sequence[float] = (0.1, 0.01, 0.005, 0.0001),
+        init_std: float = 0.3,
+        gamma: float = 0.99,
+        value: nn.Module | None = None,
+        warm_start: bool = True,
+        action_key="action",
+    ):
+        if not isinstance(env, DMWMImaginationEnv):
+            raise TypeError(f"GradMPCPlanner needs a DMWMImaginationEnv, got {type(env).__name__}.")
+        if planning_horizon < 1 or num_candidates < 1 or optim_steps < 0 or not step_sizes:
+            raise ValueError(
+                "planning_horizon and num_candidates must be >= 1, optim_steps >= 0, "
+                "and step_sizes non-empty."
+            )
+        super().__init__(env, action_key=action_key)
+        self.in_keys = ["state", "belief"] + (["is_init"] if warm_start else [])
+        self.planning_horizon = planning_horizon
+        self.num_candidates = num_candidates
+        self.optim_steps = optim_steps
+        self.step_sizes = tuple(float(s) for s in step_sizes)
+        self.init_std = init_std
+        self.gamma = gamma
+        self.value = value
+        self.warm_start = warm_start
+        self._plan: torch.Tensor | None = None
+
+    def reset_plan(self) -> None:
+        """Forget the warm-start plan (e.g. between evaluation episodes)."""
+        self._plan = None
+
+    def step_size(self, iteration: int) -> float:
+        """Step size of ``iteration``: ``step_sizes`` spread over equal stages of the run."""
+        stage = iteration * len(self.step_sizes) // max(self.optim_steps, 1)
+        return self.step_sizes[min(stage, len(self.step_sizes) - 1)]
+
+    def imagined_return(
+        self, state: torch.Tensor, belief: torch.Tensor, actions: torch.Tensor
+    ) -> torch.Tensor:
+        """``sum_k gamma^k r(s_{k+1}) (+ gamma^H v(s_H))`` of ``actions [..., H, A]``, ``[...]``."""
+        prior, reward_net = self.env.prior, self.env.reward_net
+        batch = actions.shape[:-2]  # GRUCell takes one batch dim: flatten, then restore
+        state, belief = state.reshape(-1, state.shape[-1]), belief.reshape(-1, belief.shape[-1])
+        actions = actions.reshape(-1, *actions.shape[-2:])
+        total = actions.new_zeros(actions.shape[0])
+        discount = 1.0
+        for k in range(actions.shape[-2]):
+            mean, _, _, belief = prior(state, belief, actions[..., k, :])
+            state = mean
+            total = total + discount * reward_net(torch.cat([state, belief], -1)).squeeze(-1)
+            discount *= self.gamma
+        if self.value is not None:
+            total = total + discount * self.value(torch.cat([state, belief], -1)).squeeze(-1)
+        return total.reshape(batch)
+
+    def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Optimise the candidates and return the best one's first action, ``[..., A]``."""
+        for key in ("state", "belief"):
+            if tensordict.get(key, None) is None:
+                raise KeyError(f"GradMPCPlanner: the input TensorDict has no entry {key!r}.")
+        batch = tensordict.batch_size
+        spec = self.action_spec
+        low, high = spec.space.low, spec.space.high
+        shape = (*batch, self.num_candidates, self.planning_horizon, *spec.shape[-1:])
+        mean = torch.zeros(*batch, 1, *shape[-2:], device=low.device)
+        if self.warm_start and self._plan is not None and self._plan.shape[:-2] == batch:
+            shifted = torch.cat(
+                [self._plan[..., 1:, :], torch.zeros_like(self._plan[..., :1, :])], -2
+            )
+            is_init = tensordict.get("is_init", None)
+            if is_init is not None:
+                shifted = shifted * (~is_init.bool()).reshape(*batch, 1, 1).to(shifted.dtype)
+            mean = shifted.unsqueeze(-3)
+        candidates = (mean + self.init_std * torch.randn(shape, device=low.device)).clamp(low, high)
+        state = tensordict.get("state").unsqueeze(-2).expand(*shape[:-2], -1)
+        belief = tensordict.get("belief").unsqueeze(-2).expand(*shape[:-2], -1)
+        with torch.enable_grad():
+            for iteration in range(self.optim_steps):
+                candidates = candidates.detach().requires_grad_(True)
+                returns = self.imagined_return(state, belief, candidates)
+                (grad,) = torch.autograd.grad(returns.sum(), candidates)
+                step = self.step_size(iteration)
+                candidates = (candidates + step * grad).clamp(low, high)
+        with torch.no_grad():
+            returns = self.imagined_return(state, belief, candidates.detach())
+        best = returns.argmax(-1)
+        index = best.reshape(*batch, 1, 1, 1).expand(*batch, 1, *shape[-2:])
+        plan = candidates.detach().gather(-3, index).squeeze(-3)
+        self._plan = plan
+        return plan[..., 0, :]
