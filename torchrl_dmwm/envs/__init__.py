@@ -16,3 +16,8 @@ __all__ = [
     "default_action_repeat",
     "make_env",
 ]
+
+from torchrl_dmwm.envs.imagination import DMWMImaginationEnv, decode_imagination  # noqa: E402
+from torchrl_dmwm.envs.logic_consistency import LogicConsistency  # noqa: E402
+
+__all__ += ["DMWMImaginationEnv", "LogicConsistency", "decode_imagination"]

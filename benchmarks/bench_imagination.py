@@ -1,0 +1,277 @@
+"""Imagination section of the update benchmark: actor + value update on DMWMImaginationEnv.
+
+One update is what Dreamer-v1 / DMWM-AC does per training step (Algorithm 1, "Actor-Critic
+Training"): ``DreamerActorLoss`` (imagined rollout of ``H`` steps from every start + λ-returns)
+forward, backward, gradient clipping 100, Adam step, then ``DreamerValueLoss`` forward, backward,
+clipping, Adam step. At the paper's sizes (3200 starts = a 50×64 replay sample, H 30, belief 200,
+state 30, hidden 200, actor 4×200, value 3×200; LINN at its default sizes, depth 30) it times
+
+- ``torchrl``: TorchRL's own ``DreamerEnv`` on TorchRL's own modules
+  (:mod:`torchrl_reference`, built the way TorchRL's sota script builds it);
+- ``dmwm``: :class:`~torchrl_dmwm.envs.DMWMImaginationEnv` with :func:`make_actor` /
+  :func:`make_value`;
+- ``dmwm+logic``: the same env with :class:`~torchrl_dmwm.envs.LogicConsistency` appended
+  (consistency at every imagined step, no reward shaping),
+
+each in fp32 and under ``torch.autocast("cpu", torch.bfloat16)`` (forward passes; backward and
+optimiser steps outside), with the ratio to TorchRL fp32. Targets: the transform adds at most
+10 % to ``dmwm`` (same dtype); ``dmwm`` bf16 is at least 1.5x faster than TorchRL fp32.
+
+Other processes share this machine's two cores, so the variants are run in turn within each
+repeat (rotating the order) and every time is a median over the repeats, with the phases of
+the update (rollout = ``DreamerActorLoss`` forward, actor backward, value loss forward +
+backward, optimiser steps) medians too. Ratios are medians of the per-repeat ratios, measured in
+the same run, under the same load.
+
+Where the transform's time goes (profiled at 3200 starts, no-grad rollout, fp32, 2 threads):
+about half in the chain (Σ_t min(t, α) = 435 sequential depth steps per rollout, each one
+``[3200, 72] x [72, 72]`` GEMM plus two element-wise ops in the fused recursion, which is
+2-2.4x faster than ``LINN.chain_last``'s AND calls), a fifth in the two embedding MLPs
+``E_s`` / ``E_a`` (230 → 200 → 64) per step, the rest in IMPLY, Sim and bookkeeping. That is
+about 280k multiply-adds per start and step against about 2.3M for the update itself (RSSM
+prior, reward, actor forward + backward, value), a floor near 12 % in fp32; in bf16 LINN's
+narrow GEMMs gain less from AMX than the 200/600-wide ones of the update, so the share grows.
+TorchRL's per-step TensorDict overhead is not the bottleneck here: a 30-step rollout of a
+tiny model at 3200 starts costs about 0.15 s in either env.
+
+Run: ``python benchmarks/bench_imagination.py`` (or ``python -m benchmarks.bench_imagination``);
+``run(args)`` returns the table rows. ``--threads 1`` gives steadier ratios on a loaded machine.
+"""
+
+from __future__ import annotations
+
+import os
+
+# With other processes on the cores, OpenMP's spinning waits make every small op of a 2-thread
+# run 10-50x slower (measured: 30 LINN AND calls on 3200 rows, 3.8 s against 73 ms passive).
+# It only takes effect if torch is not imported yet (standalone runs).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+from torchrl.data import Bounded  # noqa: E402
+from torchrl.envs import TransformedEnv  # noqa: E402
+from torchrl.objectives import DreamerActorLoss, DreamerValueLoss  # noqa: E402
+
+from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency  # noqa: E402
+from torchrl_dmwm.modules.actor_critic import make_actor, make_value  # noqa: E402
+from torchrl_dmwm.modules.logic import LINN  # noqa: E402
+from torchrl_dmwm.modules.world_model import DMWMWorldModel  # noqa: E402
+
+try:  # run as ``python -m benchmarks.bench_imagination`` or imported by the combined benchmark
+    from benchmarks.torchrl_reference import make_dreamer_v1, make_imagination_starts
+except ImportError:  # run as ``python benchmarks/bench_imagination.py``
+    from torchrl_reference import make_dreamer_v1, make_imagination_starts
+
+__all__ = ["add_arguments", "run", "format_table", "main"]
+
+VARIANTS = ("torchrl", "dmwm", "dmwm+logic")
+PHASES = ("rollout", "actor_backward", "value", "optim")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Adds this section's options (all optional) to ``parser``."""
+    group = parser.add_argument_group("imagination")
+    group.add_argument("--starts", type=int, default=3200, help="imagination starts (B*T)")
+    group.add_argument("--horizon", type=int, default=30)
+    group.add_argument("--action-dim", type=int, default=1)
+    group.add_argument("--depth", type=int, default=30, help="LINN depth (alpha)")
+    group.add_argument("--repeats", type=int, default=5, help="timed repeats per variant")
+    group.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    group.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    group.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    return parser
+
+
+@dataclass
+class _Setup:
+    """What one actor + value update needs."""
+
+    actor_loss: DreamerActorLoss
+    value_loss: DreamerValueLoss
+    actor: nn.Module
+    value: nn.Module
+    actor_opt: torch.optim.Optimizer
+    value_opt: torch.optim.Optimizer
+    grad_clip: float = 100.0
+
+
+def _torchrl(args) -> _Setup:
+    model = make_dreamer_v1(action_dim=args.action_dim, horizon=args.horizon)
+    return _Setup(
+        model.actor_loss,
+        model.value_loss,
+        model.actor,
+        model.value,
+        model.actor_opt,
+        model.value_opt,
+    )
+
+
+def _dmwm(args, logic: bool) -> _Setup:
+    world_model = DMWMWorldModel((5,), args.action_dim)  # paper sizes; only prior + reward run
+    env = DMWMImaginationEnv(world_model)
+    if logic:
+        linn = LINN(world_model.feature_dim, args.action_dim, depth=args.depth)
+        env = TransformedEnv(env, LogicConsistency(linn))
+    actor = make_actor(Bounded(-1.0, 1.0, (args.action_dim,)))
+    value = make_value()
+    actor_loss = DreamerActorLoss(actor, value, env, imagination_horizon=args.horizon)
+    actor_loss.make_value_estimator(gamma=0.99, lmbda=0.95)
+    value_loss = DreamerValueLoss(value, discount_loss=True, gamma=0.99)
+    return _Setup(
+        actor_loss,
+        value_loss,
+        actor,
+        value,
+        torch.optim.Adam(actor.parameters(), lr=1e-4, eps=1e-4),
+        torch.optim.Adam(value.parameters(), lr=1e-4, eps=1e-4),
+    )
+
+
+def _autocast(dtype: str):
+    if dtype == "bf16":
+        return torch.autocast("cpu", torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def _update(setup: _Setup, starts, dtype: str) -> dict[str, float]:
+    """One actor + value update; returns the seconds of each phase."""
+    times = {}
+    clock = time.perf_counter()
+
+    def lap(name):
+        nonlocal clock
+        now = time.perf_counter()
+        times[name] = times.get(name, 0.0) + now - clock
+        clock = now
+
+    with _autocast(dtype):
+        actor_td, fake_data = setup.actor_loss(starts)
+    lap("rollout")
+    setup.actor_opt.zero_grad(set_to_none=True)
+    actor_td["loss_actor"].backward()
+    lap("actor_backward")
+    nn.utils.clip_grad_norm_(setup.actor.parameters(), setup.grad_clip)
+    setup.actor_opt.step()
+    lap("optim")
+    with _autocast(dtype):
+        value_td, _ = setup.value_loss(fake_data)
+    setup.value_opt.zero_grad(set_to_none=True)
+    value_td["loss_value"].backward()
+    lap("value")
+    nn.utils.clip_grad_norm_(setup.value.parameters(), setup.grad_clip)
+    setup.value_opt.step()
+    lap("optim")
+    times["total"] = sum(times.values())
+    return times
+
+
+def run(args: argparse.Namespace | None = None) -> list[dict]:
+    """Runs the imagination section; returns table rows.
+
+    Each row: ``section`` ("imagination"), ``variant``, ``dtype``, ``median_s`` (seconds per
+    update), the phase medians ``rollout_s``, ``actor_backward_s``, ``value_s``, ``optim_s``,
+    ``ratio_torchrl`` (against TorchRL fp32), ``ratio_dmwm`` (``dmwm+logic`` against ``dmwm`` of
+    the same dtype), ``target`` and ``ok``. Ratios are medians over the repeats of the ratio
+    within a repeat, which cancels load drifts better than a ratio of medians.
+    """
+    defaults = add_arguments(argparse.ArgumentParser()).parse_args([])
+    args = argparse.Namespace(**{**vars(defaults), **vars(args or argparse.Namespace())})
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    starts = make_imagination_starts(args.starts, generator=torch.Generator().manual_seed(0))
+    builders = {
+        "torchrl": lambda: _torchrl(args),
+        "dmwm": lambda: _dmwm(args, logic=False),
+        "dmwm+logic": lambda: _dmwm(args, logic=True),
+    }
+    cases = [(v, d) for v in args.variants for d in args.dtypes]
+    setups = {variant: builders[variant]() for variant in args.variants}
+    for variant, dtype in cases:  # warm-up (allocator, lazy caches)
+        _update(setups[variant], starts, dtype)
+    samples = {case: [] for case in cases}
+    for repeat in range(args.repeats):
+        shift = repeat % len(cases)
+        for case in cases[shift:] + cases[:shift]:
+            samples[case].append(_update(setups[case[0]], starts, case[1]))
+    medians = {
+        case: {k: statistics.median(s[k] for s in runs) for k in (*PHASES, "total")}
+        for case, runs in samples.items()
+    }
+
+    def paired(case, reference):
+        """Median over repeats of the time ratio within a repeat (cancels slow load drifts)."""
+        if reference not in samples:
+            return None
+        pairs = zip(samples[case], samples[reference], strict=True)
+        return statistics.median(a["total"] / b["total"] for a, b in pairs)
+
+    rows = []
+    for variant, dtype in cases:
+        m = medians[(variant, dtype)]
+        ratio = paired((variant, dtype), ("torchrl", "fp32"))
+        ratio_dmwm, target, ok = None, None, None
+        if variant == "dmwm+logic" and ("dmwm", dtype) in samples:
+            ratio_dmwm = paired((variant, dtype), ("dmwm", dtype))
+            target, ok = "<= 1.10x dmwm", ratio_dmwm <= 1.10
+        elif variant == "dmwm" and dtype == "bf16" and ratio is not None:
+            target, ok = ">= 1.5x faster than torchrl fp32", ratio <= 1 / 1.5
+        rows.append(
+            dict(
+                section="imagination",
+                variant=variant,
+                dtype=dtype,
+                median_s=m["total"],
+                **{f"{phase}_s": m[phase] for phase in PHASES},
+                ratio_torchrl=ratio,
+                ratio_dmwm=ratio_dmwm,
+                target=target,
+                ok=ok,
+                repeats=args.repeats,
+            )
+        )
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """Renders rows as a fixed-width text table."""
+    head = (
+        f"{'variant':11s} {'dtype':5s} {'s/update':>9s} {'vs torchrl fp32':>16s} "
+        f"{'vs dmwm':>8s} {'rollout':>8s} {'a.bwd':>7s} {'value':>7s} {'optim':>7s}  target"
+    )
+    lines = [head]
+    for r in rows:
+        ratio = "" if r["ratio_torchrl"] is None else f"{r['ratio_torchrl']:.2f}x"
+        vs = "" if r["ratio_dmwm"] is None else f"{r['ratio_dmwm']:.2f}x"
+        ok = "" if r["ok"] is None else (" (ok)" if r["ok"] else " (MISSED)")
+        lines.append(
+            f"{r['variant']:11s} {r['dtype']:5s} {r['median_s']:9.3f} {ratio:>16s} {vs:>8s} "
+            f"{r['rollout_s']:8.3f} {r['actor_backward_s']:7.3f} {r['value_s']:7.3f} "
+            f"{r['optim_s']:7.3f}  {r['target'] or ''}{ok}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Standalone entry point: prints the imagination table."""
+    parser = add_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    args = parser.parse_args(argv)
+    print(
+        f"torch {torch.__version__}, {args.threads or torch.get_num_threads()} threads "
+        f"(OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}); {args.starts} starts, "
+        f"H {args.horizon}, action dim {args.action_dim}, LINN depth {args.depth}; medians of "
+        f"{args.repeats} interleaved repeats (noisy: shared cores)"
+    )
+    print(format_table(run(args)))
+
+
+if __name__ == "__main__":
+    main()

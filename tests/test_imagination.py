@@ -1,0 +1,395 @@
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.envs import DreamerDecoder, GymEnv, TransformedEnv
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type, step_mdp
+from torchrl.objectives import DreamerActorLoss, DreamerValueLoss
+
+from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency, decode_imagination
+from torchrl_dmwm.modules.actor_critic import make_actor, make_value
+from torchrl_dmwm.modules.logic import LINN
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+STATE, BELIEF, ACTION = 4, 16, 2
+SIZES = dict(belief_dim=BELIEF, state_dim=STATE, hidden_dim=BELIEF, embedding_dim=16)
+DEPTH = 3
+
+
+def make_world_model(**kwargs):
+    return DMWMWorldModel((5,), ACTION, **SIZES, **kwargs)
+
+
+def make_linn(wm, depth=DEPTH):
+    return LINN(wm.feature_dim, ACTION, logic_dim=8, embed_hidden=16, op_hidden=8, depth=depth)
+
+
+def make_starts(*shape):
+    return TensorDict(
+        {"state": torch.randn(*shape, STATE), "belief": torch.randn(*shape, BELIEF).tanh()},
+        list(shape),
+    )
+
+
+def make_actor_value():
+    actor = make_actor(
+        Bounded(-1.0, 1.0, (ACTION,)), state_dim=STATE, belief_dim=BELIEF, num_cells=16
+    )
+    value = make_value(state_dim=STATE, belief_dim=BELIEF, num_cells=16)
+    return actor, value
+
+
+def logic_env(wm, linn, **kwargs):
+    return TransformedEnv(DMWMImaginationEnv(wm), LogicConsistency(linn, **kwargs))
+
+
+def rollout(env, actor, starts, steps):
+    with set_exploration_type(ExplorationType.RANDOM):
+        return env.rollout(steps, actor, auto_reset=False, tensordict=env.reset(starts.clone()))
+
+
+def batch_consistency(linn, data, depth=None):
+    """``LINN.consistency`` on the rollout's features [start, next_0, ..., next_{T-1}]."""
+    start = torch.cat([data["belief"], data["state"]], -1)[..., :1, :]
+    following = torch.cat([data["next", "belief"], data["next", "state"]], -1)
+    features = torch.cat([start, following], -2)
+    with torch.no_grad():
+        return linn.consistency(features, data["action"], depth=depth)
+
+
+# ---------------------------------------------------------------------- specs
+
+
+@pytest.mark.parametrize("continuation", [False, True])
+@pytest.mark.parametrize("decode", [False, True])
+def test_check_env_specs_plain(continuation, decode):
+    env = DMWMImaginationEnv(make_world_model(continuation=continuation), decode=decode)
+    check_env_specs(env)
+    check_env_specs(env, tensordict=make_starts(6))
+    check_env_specs(env, tensordict=make_starts(2, 3))
+
+
+@pytest.mark.parametrize("depth0", [False, True])
+def test_check_env_specs_logic(depth0):
+    wm = make_world_model()
+    env = logic_env(wm, make_linn(wm), depth0=depth0)
+    check_env_specs(env)
+    assert ("logic", "consistency") in env.observation_spec.keys(True, True)
+    assert (("logic", "consistency_depth0") in env.observation_spec.keys(True, True)) == depth0
+
+
+def test_set_specs_from_env_takes_action_spec():
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    env = DMWMImaginationEnv.from_world_model(wm, GymEnv("Pendulum-v1"))
+    assert torch.allclose(env.action_spec.space.high, torch.tensor([2.0]))
+    assert set(env.observation_spec.keys()) == {"state", "belief"}
+    check_env_specs(env)
+    with pytest.raises(ValueError, match="1-dim actions"):
+        DMWMImaginationEnv(wm, action_spec=Bounded(-1.0, 1.0, (3,)))
+
+
+def test_terminate_from_continuation_head():
+    env = DMWMImaginationEnv(make_world_model(continuation=True), terminate=True)
+    data = env.rollout(
+        4, auto_reset=False, tensordict=env.reset(make_starts(16)), break_when_any_done=False
+    )
+    cont = data["next", "continuation"]
+    assert ((cont >= 0) & (cont <= 1)).all()
+    assert torch.equal(data["next", "terminated"], cont < 0.5)
+    with pytest.raises(ValueError, match="continuation head"):
+        DMWMImaginationEnv(make_world_model(), terminate=True)
+
+
+# ---------------------------------------------------------------------- start errors
+
+
+def test_missing_latents_raise_key_error():
+    env = DMWMImaginationEnv(make_world_model())
+    with pytest.raises(KeyError, match="'belief'"):
+        env.reset(TensorDict({"state": torch.randn(3, STATE)}, [3]))
+    with pytest.raises(KeyError, match="'state'"):
+        env.reset(TensorDict({"belief": torch.randn(3, BELIEF)}, [3]))
+
+
+def test_wrong_latent_shapes_raise_value_error():
+    env = DMWMImaginationEnv(make_world_model())
+    bad = TensorDict({"state": torch.randn(3, STATE + 1), "belief": torch.randn(3, BELIEF)}, [3])
+    with pytest.raises(ValueError, match="'state' has shape"):
+        env.reset(bad)
+    bad = TensorDict({"state": torch.randn(3, STATE), "belief": torch.randn(3, 2, BELIEF)}, [3])
+    with pytest.raises(ValueError, match="'belief' has shape"):
+        env.reset(bad)
+
+
+# ---------------------------------------------------------------------- rollouts
+
+
+@pytest.mark.parametrize("shape", [(6,), (2, 3)])
+def test_rollout_batch_shapes(shape):
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    env = logic_env(wm, linn, depth0=True)
+    actor, _ = make_actor_value()
+    data = rollout(env, actor, make_starts(*shape), 5)
+    assert data.batch_size == (*shape, 5)
+    assert data["next", "reward"].shape == (*shape, 5, 1)
+    assert data["next", "logic", "consistency"].shape == (*shape, 5, 1)
+    assert data["next", "logic", "step"][(0,) * len(shape)].flatten().tolist() == [1, 2, 3, 4, 5]
+    assert torch.isnan(data["logic", "consistency"][..., 0, :]).all()  # no transition at a reset
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, data),
+        atol=1e-5,
+        rtol=0,
+    )
+
+
+def test_raw_starts_roll_out_on_the_plain_env():
+    env = DMWMImaginationEnv(make_world_model())
+    actor, _ = make_actor_value()
+    data = env.rollout(3, actor, auto_reset=False, tensordict=make_starts(4))
+    assert data.batch_size == (4, 3)
+    assert not data["next", "done"].any()
+
+
+# ---------------------------------------------------------------------- LogicConsistency
+
+
+@pytest.mark.parametrize("shaping", [0.0, 0.3])
+def test_rollout_consistency_equals_batch_consistency(shaping):
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    env = logic_env(wm, linn, depth0=True, reward_shaping=shaping)
+    actor, _ = make_actor_value()
+    data = rollout(env, actor, make_starts(5), 9)  # H > depth + 1: the window wraps
+    rollout_c = data["next", "logic", "consistency"][..., 0]
+    torch.testing.assert_close(rollout_c, batch_consistency(linn, data), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        data["next", "logic", "consistency_depth0"][..., 0],
+        batch_consistency(linn, data, depth=0),
+        atol=1e-5,
+        rtol=0,
+    )
+    # the transform called on the rollout scores it in one batch, with the same numbers
+    scored = LogicConsistency(linn)(data.clone())
+    torch.testing.assert_close(
+        scored["next", "logic", "consistency"][..., 0], rollout_c, atol=1e-5, rtol=0
+    )
+
+
+@pytest.mark.parametrize(
+    "cross, fused, expect_fused",
+    [
+        ("lowrank", True, True),
+        ("none", True, True),
+        ("bilinear", True, False),
+        ("lowrank", False, False),
+    ],
+)
+def test_chain_paths_match_batch_consistency(cross, fused, expect_fused):
+    wm = make_world_model()
+    linn = LINN(
+        wm.feature_dim,
+        ACTION,
+        logic_dim=8,
+        embed_hidden=16,
+        op_hidden=8,
+        depth=DEPTH,
+        cross=cross,
+        cross_rank=3,
+    ).eval()
+    transform = LogicConsistency(linn, fused=fused)
+    assert transform.fused == expect_fused  # the fused recursion or LINN.chain_last
+    env = TransformedEnv(DMWMImaginationEnv(wm), transform)
+    actor, _ = make_actor_value()
+    data = rollout(env, actor, make_starts(5), 7)
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, data),
+        atol=1e-5,
+        rtol=0,
+    )
+
+
+def test_bf16_autocast_keeps_the_fused_chain():
+    wm = make_world_model()
+    linn = make_linn(wm).requires_grad_(False)  # as under DreamerActorLoss's hold_out_net
+    transform = LogicConsistency(linn)
+    env = TransformedEnv(DMWMImaginationEnv(wm), transform)
+    actor, _ = make_actor_value()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no fall-back warning
+        with torch.autocast("cpu", torch.bfloat16):
+            data = rollout(env, actor, make_starts(5), 6)
+            expected = batch_consistency(linn, data)
+    assert transform.fused
+    consistency = data["next", "logic", "consistency"]
+    assert consistency.dtype == torch.float32 and data["next", "reward"].dtype == torch.float32
+    torch.testing.assert_close(consistency[..., 0], expected, atol=2e-2, rtol=0)
+
+
+def test_window_survives_switching_gradient_mode_mid_rollout():
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    env = logic_env(wm, linn, reward_shaping=0.1)
+    actor, _ = make_actor_value()
+    td, steps = env.reset(make_starts(4)), []
+    for t in range(8):  # alternate: ring buffer (no grad) <-> list of compositions (grad)
+        with torch.set_grad_enabled(t % 3 == 0), set_exploration_type(ExplorationType.RANDOM):
+            td = env.step(actor(td))
+        steps.append(td.clone())
+        td = env.step_mdp(td)
+    data = torch.stack(steps, -1)
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, data),
+        atol=1e-5,
+        rtol=0,
+    )
+
+
+def test_reset_clears_the_window():
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    env = logic_env(wm, linn)
+    actor, _ = make_actor_value()
+    starts = make_starts(4)
+    torch.manual_seed(1)
+    first = rollout(env, actor, starts, 6)
+    torch.manual_seed(1)
+    second = rollout(env, actor, starts, 6)
+    torch.testing.assert_close(
+        first["next", "logic", "consistency"], second["next", "logic", "consistency"]
+    )
+    # a continuation of the rollout keeps its window: steps 7.. extend the same chain
+    more = env.rollout(3, actor, auto_reset=False, tensordict=step_mdp(second[..., -1]))
+    assert more["next", "logic", "step"][0].flatten().tolist() == [7, 8, 9]
+    both = torch.cat([second, more], -1)
+    torch.testing.assert_close(
+        both["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, both),
+        atol=1e-5,
+        rtol=0,
+    )
+
+
+def test_interleaved_rollouts_raise():
+    wm = make_world_model()
+    env = logic_env(wm, make_linn(wm).eval())
+    actor, _ = make_actor_value()
+    first, second = env.reset(make_starts(4)), env.reset(make_starts(4))
+    first = env.step_mdp(env.step(actor(first)))
+    second = env.step_mdp(env.step(actor(second)))
+    with pytest.raises(RuntimeError, match="another rollout"):
+        env.step(actor(first))
+
+
+def test_reward_shaping_adds_lambda_log_consistency():
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    actor, _ = make_actor_value()
+    starts, lam = make_starts(5), 0.7
+    torch.manual_seed(3)
+    plain = rollout(logic_env(wm, linn), actor, starts, 6)
+    torch.manual_seed(3)
+    shaped = rollout(logic_env(wm, linn, reward_shaping=lam), actor, starts, 6)
+    consistency = shaped["next", "logic", "consistency"]
+    torch.testing.assert_close(shaped["next", "state"], plain["next", "state"])
+    torch.testing.assert_close(consistency, plain["next", "logic", "consistency"])
+    torch.testing.assert_close(
+        shaped["next", "reward"] - plain["next", "reward"],
+        lam * torch.log(consistency),
+        atol=1e-6,
+        rtol=0,
+    )
+
+
+# ---------------------------------------------------------------------- DreamerActorLoss
+
+
+def _losses(env, actor, value, horizon=5):
+    actor_loss = DreamerActorLoss(actor, value, env, imagination_horizon=horizon)
+    actor_loss.make_value_estimator(gamma=0.99, lmbda=0.95)
+    return actor_loss, DreamerValueLoss(value)
+
+
+@pytest.mark.parametrize("logic", [False, True])
+@pytest.mark.parametrize("shape", [(6,), (2, 3)])
+def test_dreamer_actor_and_value_losses_backpropagate(logic, shape):
+    wm = make_world_model()
+    linn = make_linn(wm)
+    env = logic_env(wm, linn) if logic else DMWMImaginationEnv(wm)
+    actor, value = make_actor_value()
+    actor_loss, value_loss = _losses(env, actor, value)
+    loss_td, fake_data = actor_loss(make_starts(*shape))
+    loss_td["loss_actor"].backward()
+    for name, p in actor.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    assert all(p.grad is None for p in wm.parameters())  # the env is held out of the graph
+    assert fake_data.batch_size == (*shape, 5)
+    value_td, _ = value_loss(fake_data)
+    value_td["loss_value"].backward()
+    for name, p in value.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    if logic:
+        assert fake_data["next", "logic", "consistency"].shape == (*shape, 5, 1)
+        assert all(p.grad is None for p in linn.parameters())
+
+
+def test_reward_shaping_gradient_reaches_the_actor():
+    wm = make_world_model()
+    linn = make_linn(wm)
+    actor, value = make_actor_value()
+    with torch.no_grad():  # zero reward and value: the shaped term is the only signal
+        for net in (wm.reward_net, value.module):
+            net[-1].weight.zero_()
+            net[-1].bias.zero_()
+    starts = make_starts(6)
+    for lam, expect in ((0.0, False), (0.5, True)):
+        for p in actor.parameters():
+            p.grad = None
+        actor_loss, _ = _losses(logic_env(wm, linn, reward_shaping=lam), actor, value)
+        actor_loss(starts)[0]["loss_actor"].backward()
+        grads = torch.stack([p.grad.abs().sum() for p in actor.parameters()])
+        assert bool((grads > 0).any()) == expect
+        assert all(p.grad is None for p in linn.parameters())
+
+
+# ---------------------------------------------------------------------- decoding
+
+
+def test_decode_vector_observations():
+    wm = make_world_model()
+    env = DMWMImaginationEnv(wm)
+    data = env.rollout(4, auto_reset=False, tensordict=env.reset(make_starts(3)))
+    assert env.decode(data).shape == (3, 4, 5)
+    assert decode_imagination(wm, data, include_start=True).shape == (3, 5, 5)
+
+
+@pytest.mark.pixels
+def test_decode_pixels_to_uint8_frames():
+    wm = DMWMWorldModel(
+        (3, 64, 64),
+        ACTION,
+        cnn_channels=4,
+        embedding_dim=128,
+        belief_dim=BELIEF,
+        state_dim=STATE,
+        hidden_dim=BELIEF,
+    )
+    env = DMWMImaginationEnv(wm)
+    data = env.rollout(3, auto_reset=False, tensordict=env.reset(make_starts(2)))
+    frames = env.decode(data)
+    assert frames.dtype == torch.uint8 and frames.shape == (2, 3, 3, 64, 64)
+    assert decode_imagination(wm, data, include_start=True, chunk=2).shape == (2, 4, 3, 64, 64)
+    # decode=True writes the frames at every step, as the real env's "pixels"
+    video_env = DMWMImaginationEnv(wm, decode=True)
+    check_env_specs(video_env, tensordict=make_starts(2))
+    data = video_env.rollout(2, auto_reset=False, tensordict=video_env.reset(make_starts(2)))
+    assert data["next", "pixels"].dtype == torch.uint8
+    # TorchRL's own DreamerDecoder transform works on the env's obs_decoder
+    decoder_env = TransformedEnv(DMWMImaginationEnv(wm), DreamerDecoder())
+    decoded = decoder_env.rollout(2, auto_reset=False, tensordict=decoder_env.reset(make_starts(2)))
+    assert decoded["next", "reco_pixels"].shape == (2, 2, 3, 64, 64)

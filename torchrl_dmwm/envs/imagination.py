@@ -1,0 +1,310 @@
+"""DMWMImaginationEnv: imagined rollouts on the prior of RSSM-S1 (paper §2.1 Eq. 1, Algorithm 1).
+
+Algorithm 1's "Imagine ``{(z_τ, a_τ)}`` from each ``z_t``" as a TorchRL environment: it resets to
+given posterior latents ``(state, belief)`` and steps with the prior only, ``h_{t+1} =
+f(h_t, z_t, a_t)``, ``ẑ_{t+1} ~ p(z_{t+1} | h_{t+1})``, predicting the reward (and, where the world
+model has a continuation head, the continuation probability). It subclasses TorchRL's
+``DreamerEnv``, so it is a drop-in ``model_based_env`` for ``DreamerActorLoss``; TorchRL's
+``DreamerDecoder`` transform works on it too. :func:`decode_imagination` turns an imagined
+rollout into observations (``uint8`` frames for pixel models), for videos of what the model
+imagines.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.data import Bounded, Categorical, Composite, TensorSpec, Unbounded
+from torchrl.data.utils import DEVICE_TYPING
+from torchrl.envs import EnvBase
+from torchrl.envs.model_based.dreamer import DreamerEnv
+from torchrl.modules import WorldModelWrapper
+
+from torchrl_dmwm.modules.observation import postprocess_pixels
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
+
+__all__ = ["DMWMImaginationEnv", "decode_imagination"]
+
+
+def _require(tensordict: TensorDictBase, key, owner: str, what: str) -> torch.Tensor:
+    value = tensordict.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{owner}: the {what} TensorDict has no entry {key!r}; imagination starts from "
+            f"posterior latents, so it needs both 'state' and 'belief' (got keys "
+            f"{sorted(map(str, tensordict.keys(True, True)))})."
+        )
+    return value
+
+
+def decode_imagination(
+    world_model: DMWMWorldModel | DMWMImaginationEnv,
+    rollout: TensorDictBase,
+    *,
+    include_start: bool = False,
+    chunk: int | None = 4096,
+) -> torch.Tensor:
+    """Decode the imagined latents of a rollout into observations (for videos).
+
+    Args:
+        world_model: the :class:`DMWMWorldModel` whose decoder is used (or a
+            :class:`DMWMImaginationEnv` built on it).
+        rollout: an imagined rollout ``[..., T]`` with ``("next", "state" | "belief")`` (and root
+            ``"state"`` / ``"belief"`` if ``include_start``).
+        include_start: prepend the start latents, giving ``T + 1`` frames.
+        chunk: decode at most this many frames per decoder call (bounds memory); ``None``
+            decodes all at once.
+
+    Returns:
+        Without gradients: for pixel models ``uint8`` frames ``[..., T, 3, 64, 64]`` (the
+        decoder's output in PlaNet's [-0.5, 0.5] space mapped back with ``postprocess_pixels``),
+        else the decoded float vectors ``[..., T, obs_dim]``.
+    """
+    name = "decode_imagination"
+    if rollout.ndim < 1:
+        raise ValueError(f"{name}: expected a [..., T] rollout, got batch size [].")
+    state = _require(rollout, ("next", "state"), name, "rollout")
+    belief = _require(rollout, ("next", "belief"), name, "rollout")
+    if include_start:
+        state = torch.cat([_require(rollout, "state", name, "rollout")[..., :1, :], state], -2)
+        belief = torch.cat([_require(rollout, "belief", name, "rollout")[..., :1, :], belief], -2)
+    lead = state.shape[:-1]
+    state, belief = state.reshape(-1, state.shape[-1]), belief.reshape(-1, belief.shape[-1])
+    step = chunk if chunk else state.shape[0]
+    with torch.no_grad():
+        frames = [
+            world_model.decoder(state[i : i + step], belief[i : i + step])
+            for i in range(0, state.shape[0], max(step, 1))
+        ]
+    out = torch.cat(frames) if frames else state.new_zeros(0, *world_model.obs_shape)
+    out = out.reshape(*lead, *out.shape[1:])
+    if world_model.from_pixels:
+        return postprocess_pixels(out, world_model.bit_depth)
+    return out.float()
+
+
+class DMWMImaginationEnv(DreamerEnv):
+    """Imagination environment on the prior of a :class:`DMWMWorldModel` (Eq. 1).
+
+    ``reset(td)`` starts from ``td``'s posterior ``"state"`` / ``"belief"`` (any batch shape:
+    ``[N]`` starts or a whole ``[B, T]`` replay slice); ``step`` takes ``"action"`` and writes the
+    prior's next ``"state"`` (sampled, or the prior mean with ``sample=False``) and
+    ``"belief"`` and the predicted ``"reward"`` under ``"next"``. With a continuation head the
+    continuation probability ``"continuation"`` (TorchRL DreamerV3's key) is an observation;
+    imagination never terminates unless ``terminate=True`` (then ``terminated`` is
+    ``continuation < 0.5``). Keep ``terminate=False`` for ``DreamerActorLoss``: TorchRL's
+    ``rollout`` stops the whole batch at the first done entry, and the loss ignores done flags
+    anyway (use the continuation as a discount instead, as TorchRL's DreamerV3 does).
+
+    The step runs the world model's modules on plain tensors (the same computation as
+    ``self.world_model``, TorchRL's ``WorldModelWrapper`` of
+    :meth:`DMWMWorldModel.prior_step` and the heads, without its per-module TensorDict traffic).
+    Outputs are float32 as the specs say, also under ``torch.autocast``.
+
+    Args:
+        world_model: the trained System 1; its prior, heads and decoder are shared, not copied.
+
+    Keyword Args:
+        action_spec: the (bounded) action spec; defaults to ``Bounded(-1, 1, (action_dim,))``
+            (DMC); :meth:`set_specs_from_env` takes it from a real env instead.
+        device: device of the env and of the world model.
+        batch_size: nominal batch size of the specs; the env is not batch-locked, so it accepts
+            starts of any batch shape.
+        decode: also write the decoded observation (``world_model.obs_key``: ``uint8`` pixels via
+            ``postprocess_pixels``, or the float vector) at every step, e.g. for TorchRL's
+            ``VideoRecorder``. Costly for pixels; off for training.
+        sample: sample the prior state (Dreamer) or take its mean.
+        terminate: mark ``terminated`` where the continuation probability is below 0.5 (models
+            with a continuation head only).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> wm = DMWMWorldModel((5,), 2, belief_dim=16, state_dim=4, hidden_dim=16,
+        ...                     embedding_dim=16)
+        >>> env = DMWMImaginationEnv(wm)
+        >>> starts = TensorDict({"state": torch.randn(8, 4), "belief": torch.randn(8, 16)}, [8])
+        >>> rollout = env.rollout(5, auto_reset=False, tensordict=env.reset(starts))
+        >>> rollout["next", "reward"].shape
+        torch.Size([8, 5, 1])
+    """
+
+    def __init__(
+        self,
+        world_model: DMWMWorldModel,
+        *,
+        action_spec: TensorSpec | None = None,
+        device: DEVICE_TYPING = "cpu",
+        batch_size: torch.Size | None = None,
+        decode: bool = False,
+        sample: bool = True,
+        terminate: bool = False,
+    ):
+        if not isinstance(world_model, DMWMWorldModel):
+            raise TypeError(
+                f"DMWMImaginationEnv needs a DMWMWorldModel, got {type(world_model).__name__}; "
+                "for other world models use TorchRL's DreamerEnv."
+            )
+        if terminate and world_model.continue_net is None:
+            raise ValueError(
+                "terminate=True needs a world model with a continuation head (continuation=True)."
+            )
+        heads = [world_model.reward_module()]
+        continuation = world_model.continuation_module()
+        if continuation is not None:
+            heads.append(continuation)
+        wrapper = WorldModelWrapper(
+            world_model.prior_step(out_prefix=(), sample=sample), TensorDictSequential(*heads)
+        )
+        super().__init__(
+            wrapper,
+            prior_shape=torch.Size([world_model.state_dim]),
+            belief_shape=torch.Size([world_model.belief_dim]),
+            obs_decoder=world_model.decoder_module(),
+            device=device,
+            batch_size=batch_size,
+        )
+        # The modules the fast step calls (shared with world_model and self.world_model).
+        self.prior = world_model.prior
+        self.reward_net = world_model.reward_net
+        self.continue_net = world_model.continue_net
+        self.decoder = world_model.decoder
+        self.state_dim, self.belief_dim = world_model.state_dim, world_model.belief_dim
+        self.action_dim = world_model.action_dim
+        self.obs_key, self.obs_shape = world_model.obs_key, world_model.obs_shape
+        self.from_pixels, self.bit_depth = world_model.from_pixels, world_model.bit_depth
+        self.sample, self.decode_obs_in_step, self.terminate = sample, decode, terminate
+        if action_spec is None:
+            action_spec = Bounded(-1.0, 1.0, (world_model.action_dim,), device=self.device)
+        self._set_specs(action_spec)
+
+    @classmethod
+    def from_world_model(
+        cls, world_model: DMWMWorldModel, env: EnvBase | None = None, **kwargs
+    ) -> DMWMImaginationEnv:
+        """Build the imagination env of ``world_model``, taking the action spec from ``env``."""
+        out = cls(world_model, **kwargs)
+        if env is not None:
+            out.set_specs_from_env(env)
+        return out
+
+    # ------------------------------------------------------------------ specs
+    def _set_specs(self, action_spec: TensorSpec) -> None:
+        shape, device = self.batch_size, self.device
+        if action_spec.shape[-1:] != (self.action_dim,):
+            raise ValueError(
+                f"action spec has shape {tuple(action_spec.shape)}, but the world model takes "
+                f"{self.action_dim}-dim actions."
+            )
+        latents = {
+            "state": Unbounded((*shape, self.state_dim), device=device),
+            "belief": Unbounded((*shape, self.belief_dim), device=device),
+        }
+        observations = dict(latents)
+        if self.continue_net is not None:
+            observations["continuation"] = Bounded(0.0, 1.0, (*shape, 1), device=device)
+        if self.decode_obs_in_step:
+            obs_shape = (*shape, *self.obs_shape)
+            observations[self.obs_key] = (
+                Bounded(0, 255, obs_shape, dtype=torch.uint8, device=device)
+                if self.from_pixels
+                else Unbounded(obs_shape, device=device)
+            )
+        self.action_spec = action_spec.expand(*shape, *action_spec.shape[-1:]).to(device)
+        self.observation_spec = Composite(observations, shape=shape, device=device)
+        self.state_spec = Composite(latents, shape=shape, device=device)
+        self.reward_spec = Unbounded((*shape, 1), device=device)
+        self.full_done_spec = Composite(
+            done=Categorical(2, (*shape, 1), dtype=torch.bool, device=device),
+            terminated=Categorical(2, (*shape, 1), dtype=torch.bool, device=device),
+            shape=shape,
+            device=device,
+        )
+
+    def set_specs_from_env(self, env: EnvBase) -> None:
+        """Take the action spec of a real env (its other specs are observations, not latents)."""
+        self._set_specs(env.action_spec_unbatched.clone())
+
+    # ------------------------------------------------------------------ reset / step
+    def _check_latents(self, tensordict: TensorDictBase, what: str):
+        name = type(self).__name__
+        state = _require(tensordict, "state", name, what)
+        belief = _require(tensordict, "belief", name, what)
+        batch = tensordict.batch_size
+        for key, value, size in (
+            ("state", state, self.state_dim),
+            ("belief", belief, self.belief_dim),
+        ):
+            if value.shape != (*batch, size):
+                raise ValueError(
+                    f"{name}: {key!r} has shape {tuple(value.shape)}, expected "
+                    f"{(*batch, size)} (the TensorDict's batch size {tuple(batch)} + ({size},))."
+                )
+        return state, belief
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is None:  # the world model's episode start: zero belief and state
+            batch = self.batch_size
+            state = torch.zeros(*batch, self.state_dim, device=self.device)
+            belief = torch.zeros(*batch, self.belief_dim, device=self.device)
+        else:
+            batch = tensordict.batch_size
+            state, belief = self._check_latents(tensordict, "start")
+        return self._latent_td(state, belief, batch)
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Complete raw starts as :meth:`reset` would (imagination never resets mid-rollout).
+
+        ``rollout(..., auto_reset=False, tensordict=starts)`` calls this on the first input: starts
+        holding only ``"state"`` / ``"belief"`` get the done flags (and continuation) that a reset
+        writes, so every step of the rollout has the same keys. Inputs that already carry
+        ``"done"`` are returned as they are (no partial resets, as in TorchRL's ``DreamerEnv``).
+        """
+        if tensordict.get("done", None) is None:
+            return self.reset(tensordict)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state, belief = self._check_latents(tensordict, "step input")
+        action = tensordict.get("action", None)
+        if action is None:
+            raise KeyError(f"{type(self).__name__}: the step input has no 'action'.")
+        batch = tensordict.batch_size
+        # TorchRL's GRUCell takes [N, ...] only: flatten any [B, T, ...] batch for the prior.
+        flat = (-1,) if len(batch) != 1 else None
+        if flat is not None:
+            state, belief = (
+                state.reshape(*flat, self.state_dim),
+                belief.reshape(*flat, self.belief_dim),
+            )
+            action = action.reshape(*flat, action.shape[-1])
+        prior_mean, _, prior_state, belief = self.prior(state, belief, action)
+        state = prior_state if self.sample else prior_mean
+        if flat is not None:
+            state = state.reshape(*batch, self.state_dim)
+            belief = belief.reshape(*batch, self.belief_dim)
+        out = self._latent_td(state, belief, batch)
+        out.set("reward", self.reward_net(state, belief).float())
+        if self.terminate:
+            terminated = out.get("continuation") < 0.5
+            out.set("terminated", terminated)
+            out.set("done", terminated.clone())
+        return out
+
+    def _latent_td(self, state, belief, batch) -> TensorDictBase:
+        out = {"state": state.float(), "belief": belief.float()}
+        if self.continue_net is not None:
+            out["continuation"] = torch.sigmoid(self.continue_net(state, belief).float())
+        if self.decode_obs_in_step:
+            with torch.no_grad():
+                decoded = self.decoder(state, belief)
+            out[self.obs_key] = (
+                postprocess_pixels(decoded, self.bit_depth) if self.from_pixels else decoded.float()
+            )
+        return TensorDict(out, batch_size=batch, device=self.device)
+
+    # ------------------------------------------------------------------ decoding
+    def decode(self, rollout: TensorDictBase, *, include_start: bool = False) -> torch.Tensor:
+        """Decoded observations of an imagined rollout; see :func:`decode_imagination`."""
+        return decode_imagination(self, rollout, include_start=include_start)

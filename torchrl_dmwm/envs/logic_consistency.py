@@ -1,0 +1,451 @@
+"""LogicConsistency: System 2's per-step consistency of an imagined rollout (paper §2.2-2.3).
+
+At every imagined step ``t`` the transform composes ``c_t = AND(E_s(f_t), E_a(f_t, a_t))``
+(Eq. 8, ``f = cat(belief, state)``), chains the last ``α + 1`` compositions
+``chain^α_t = c_{t-α} ∧ … ∧ c_t`` (Eq. 10, DESIGN §4) with :meth:`LINN.chain_last` and writes
+``C(φ^α_t) = Sim(IMPLY(chain^α_t, E_s(f_{t+1})), T)`` (Eq. 15's consistency function) under
+``("next", "logic", "consistency")``. It gives the numbers :meth:`LINN.consistency` gives on the
+whole trajectory in one batch, at a cost per step that does not grow with ``t``.
+
+Where the window lives. The last ``α`` compositions are held by the transform (like TorchRL's
+``CatFrames``), in a time-major ring buffer read through views, not in the TensorDict: TorchRL's
+``rollout`` stacks every entry of every step, so an ``[α, d]`` window carried as state would
+store ``H`` copies of it twice (root and ``"next"``): 1.5 GB and seconds of copying per actor
+update at the paper's sizes (3200 starts, H = α = 30, d = 64), several times the rollout. The
+TensorDict carries only the step index ``("logic", "step")``, so the transform can tell a
+continuation of its rollout from a fresh start: a start without it (raw posterior starts) or at
+step 0 (after ``env.reset``) begins a new chain; a continuation must be at the step the window is
+at and hold the belief the transform last emitted, else it raises instead of mixing rollouts.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import torch
+from tensordict import TensorDictBase
+from torch import Tensor, nn
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from torchrl_dmwm.modules.logic import LINN
+from torchrl_dmwm.modules.logic_operators import BinaryOperator, LowRankCross
+
+__all__ = ["LogicConsistency"]
+
+CONSISTENCY_KEY = ("logic", "consistency")
+DEPTH0_KEY = ("logic", "consistency_depth0")
+STEP_KEY = ("logic", "step")
+
+
+class _FusedChain:
+    """``chain_last(window)[-1]`` with one small GEMM per depth instead of a full AND.
+
+    For LINN's AND ``AND(x, y) = W2 relu(W1 [x; y] + b1) + b2 + P((U x) ⊙ (V y))`` (Eq. 4 with
+    the low-rank cross term, or without a cross term), the chain step
+    ``y_k = AND(c_{t-k}, y_{k-1})`` only needs the ``x``-side terms ``W1x c + b1`` and ``U c`` of
+    each composition, which are computed once when it enters the window, and the next step's
+    ``[W1y; V] y_k`` can be taken straight from the hidden state ``s_k = [relu(·), U c ⊙ V y]``
+    through ``G = [W2, P]ᵀ [W1y; V]ᵀ`` (``(h+r)²`` weights). Per depth: one ``addmm`` and two
+    in-place element-wise ops, against about ten kernels for an AND call. The same maths as
+    :meth:`LINN.chain_last` up to floating-point reassociation (checked at every start, with a
+    fall-back to ``chain_last`` if it ever disagrees).
+    """
+
+    def __init__(self, linn: LINN):
+        op, d = linn.and_op, linn.logic_dim
+        first, last = op.mlp[0], op.mlp[2]
+        device = first.weight.device.type
+        with torch.no_grad(), torch.autocast(device, enabled=False):  # exact fp32 products
+            w1 = first.weight.float()
+            w1x, w1y, b1 = w1[:, :d], w1[:, d:], first.bias.float()
+            w2, b2 = last.weight.float(), last.bias.float()
+            if op.cross is None:
+                u = v = w1.new_zeros(0, d)
+                p = w1.new_zeros(d, 0)
+            else:
+                u, v = op.cross.left.weight.float(), op.cross.right.weight.float()
+                p = op.cross.out.weight.float()
+            h, r = w1.shape[0], u.shape[0]
+            w_right = torch.cat([w1y, v])  # y-side of the first layer and of the cross term
+            w_out = torch.cat([w2, p], 1)  # y_k = s_k @ w_out.T + b2
+            g0 = b2 @ w_right.T
+            self.d, self.h, self.r = d, h, r
+            self.w_right_t = w_right.T.contiguous()
+            self.g = (w_out.T @ w_right.T).contiguous()  # s_{k+1} = s_k @ G + g0 + (x-side)
+            self.g0 = g0
+            self.w_out_t, self.b2 = w_out.T.contiguous(), b2
+            # x-side of a composition c: [W1x c + b1 + g0_h, g0_r, U c]
+            self.w_ext_t = torch.cat([w1x, w1x.new_zeros(r, d), u]).T.contiguous()
+            self.b_ext = torch.cat([b1 + g0[:h], g0[h:], b1.new_zeros(r)])
+        self._cast = {}
+
+    @staticmethod
+    def supports(linn: LINN) -> bool:
+        op = linn.and_op
+        mlp = getattr(op, "mlp", None)
+        if not (
+            isinstance(op, BinaryOperator)
+            and isinstance(mlp, nn.Sequential)
+            and len(mlp) == 3
+            and isinstance(mlp[0], nn.Linear)
+            and isinstance(mlp[1], nn.ReLU)
+            and isinstance(mlp[2], nn.Linear)
+            and mlp[0].bias is not None
+            and mlp[2].bias is not None
+        ):
+            return False
+        return op.cross is None or type(op.cross) is LowRankCross
+
+    @property
+    def width(self) -> int:
+        """Size of an extras vector."""
+        return self.h + 2 * self.r
+
+    def _mats(self, dtype):
+        if dtype not in self._cast:
+            names = ("w_right_t", "g", "g0", "w_out_t", "b2", "w_ext_t", "b_ext")
+            self._cast[dtype] = {n: getattr(self, n).to(dtype) for n in names}
+        return self._cast[dtype]
+
+    def extras(self, c: Tensor) -> Tensor:
+        """``[M, d] -> [M, h + 2r]``: what the chain needs of a composition ``c``."""
+        m = self._mats(c.dtype)
+        return torch.addmm(m["b_ext"], c, m["w_ext_t"])
+
+    def deepest(self, window: Tensor) -> Tensor:
+        """``chain_last(c)[-1]`` of a time-major window ``[n, M, d + h + 2r]`` (c, extras)."""
+        d, h, r = self.d, self.h, self.r
+        steps = window.shape[0]
+        newest = window[-1, :, :d]
+        if steps == 1:
+            return newest
+        m = self._mats(newest.dtype)
+        s = None
+        for k in range(1, steps):
+            entry = window[steps - 1 - k, :, d:]
+            bias, left = entry[:, : h + r], entry[:, h + r :]
+            if s is None:  # y_0 = c_t itself: z = [W1y; V] c_t (no g0)
+                s = torch.addmm(bias, newest, m["w_right_t"]).sub_(m["g0"])
+            else:
+                s = torch.addmm(bias, s, m["g"])
+            s[:, :h].relu_()
+            s[:, h:].mul_(left)
+        return torch.addmm(m["b2"], s, m["w_out_t"])
+
+    def check(self, linn: LINN, generator_seed: int = 0) -> bool:
+        """Whether :meth:`deepest` agrees with ``linn.chain_last`` on a random window."""
+        gen = torch.Generator().manual_seed(generator_seed)
+        c = torch.randn(2, linn.depth + 1, self.d, generator=gen, device=self.g.device)
+        with torch.no_grad(), torch.autocast(c.device.type, enabled=False):
+            window = torch.cat([c, self.extras(c.flatten(0, 1)).unflatten(0, (2, -1))], -1)
+            with linn.deterministic_order():
+                expected = linn.chain_last(c)[-1].float()
+            got = self.deepest(window.transpose(0, 1))
+        return bool(torch.allclose(got, expected, rtol=1e-4, atol=1e-4 * expected.abs().max()))
+
+
+class LogicConsistency(Transform):
+    """Per-step logical consistency ``C(φ^α_t)`` of an imagined rollout (Eq. 10, 15).
+
+    Writes ``("next", "logic", "consistency")`` ``[..., 1]`` (float32) at every step and, with
+    ``depth0=True``, ``("next", "logic", "consistency_depth0")`` (the one-step rule
+    ``φ_t: c_t → f_{t+1}``, Eq. 9); both are observations, so after ``step_mdp`` the root holds
+    the score of the transition into the current state (NaN after a reset, where there is none).
+    ``("logic", "step")`` counts the imagined steps since the start.
+
+    Scores are computed in LINN's deterministic operator order (DESIGN §2: no random AND / OR
+    input swap), so they match ``LINN.consistency`` in eval mode, and without gradients unless
+    ``reward_shaping`` is set. The chain over the window is :meth:`LINN.chain_last`; with
+    ``fused=True`` (default) its deepest entry is computed by an equivalent fused recursion
+    (``_FusedChain``: one small GEMM per depth instead of an AND call) where LINN's AND has the
+    MLP + low-rank (or no) cross form, which is checked against ``chain_last`` at every start.
+
+    Reward shaping (NOT in the paper, off by default): with ``reward_shaping=λ > 0`` the step's
+    reward becomes ``r + λ ln C(φ^α_t)``. Gradients then flow from the shaped reward through the
+    imagined features and actions into the actor; the LINN parameters are not trained by it
+    (``DreamerActorLoss`` holds the whole env, this transform included, out of the graph with
+    ``hold_out_net``; elsewhere freeze LINN yourself). This path keeps the window as a list of
+    compositions, stacks it at each step (a copy of ``α + 1`` vectors per sample) and uses
+    ``chain_last``.
+
+    Use on a ``TransformedEnv`` of :class:`~torchrl_dmwm.envs.DMWMImaginationEnv`; start each
+    rollout from ``env.reset(starts)`` (as ``DreamerActorLoss`` does) and do not interleave
+    rollouts of one env. Partial resets are not supported (imagination never resets). Outside
+    an env, calling the transform on a ``[..., T]`` rollout scores it in one batch (see
+    :meth:`forward`).
+
+    Args:
+        linn: the LINN (System 2); its ``depth`` is the chain depth ``α``.
+
+    Keyword Args:
+        depth0: also write the depth-0 consistency.
+        reward_shaping: ``λ`` of the shaped reward ``r + λ ln C``; ``0`` disables it.
+        reward_key: the reward entry that shaping modifies.
+        fused: use the fused chain recursion where LINN's operators allow it.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_dmwm.envs import DMWMImaginationEnv
+        >>> from torchrl_dmwm.modules.logic import LINN
+        >>> from torchrl_dmwm.modules.world_model import DMWMWorldModel
+        >>> wm = DMWMWorldModel((5,), 2, belief_dim=16, state_dim=4, hidden_dim=16,
+        ...                     embedding_dim=16)
+        >>> linn = LINN(wm.feature_dim, 2, logic_dim=8, embed_hidden=16, op_hidden=8, depth=3)
+        >>> env = TransformedEnv(DMWMImaginationEnv(wm), LogicConsistency(linn))
+        >>> starts = TensorDict({"state": torch.randn(8, 4), "belief": torch.randn(8, 16)}, [8])
+        >>> rollout = env.rollout(5, auto_reset=False, tensordict=env.reset(starts))
+        >>> rollout["next", "logic", "consistency"].shape
+        torch.Size([8, 5, 1])
+    """
+
+    def __init__(
+        self,
+        linn: LINN,
+        *,
+        depth0: bool = False,
+        reward_shaping: float = 0.0,
+        reward_key="reward",
+        fused: bool = True,
+    ):
+        if not isinstance(linn, LINN):
+            raise TypeError(f"LogicConsistency needs a LINN, got {type(linn).__name__}.")
+        if reward_shaping < 0 or not math.isfinite(reward_shaping):
+            raise ValueError(f"reward_shaping must be a finite λ >= 0, got {reward_shaping}.")
+        out_keys = [CONSISTENCY_KEY, STEP_KEY] + ([DEPTH0_KEY] if depth0 else [])
+        super().__init__(in_keys=["belief", "state", "action"], out_keys=out_keys)
+        self.linn = linn
+        self.depth0 = depth0
+        self.reward_shaping = float(reward_shaping)
+        self.reward_key = reward_key
+        self.fused = fused and _FusedChain.supports(linn)
+        self._clear()
+
+    # ------------------------------------------------------------------ window state
+    def _clear(self) -> None:
+        self._count = 0  # compositions pushed since the start of the rollout
+        # ring buffer [2W, M, d (+ extras)] (no-grad path) or the last W compositions (gradient)
+        self._buffer: Tensor | None = None
+        self._history: list[Tensor] | None = None
+        self._v_next: Tensor | None = None  # E_s(f_{t+1}) of the last step = v of the next one
+        self._last_belief: Tensor | None = None
+        self._batch: torch.Size | None = None
+        self._chain: _FusedChain | None = None  # rebuilt per rollout: LINN may have trained
+
+    @property
+    def _width(self) -> int:
+        """Compositions the deepest chain reads: ``α + 1``."""
+        return self.linn.depth + 1
+
+    def _fused_chain(self) -> _FusedChain | None:
+        if not self.fused:
+            return None
+        if self._chain is None:
+            chain = _FusedChain(self.linn)
+            if not chain.check(self.linn):
+                warnings.warn(
+                    "LogicConsistency: the fused chain disagrees with LINN.chain_last for this "
+                    "LINN; falling back to chain_last.",
+                    stacklevel=3,
+                )
+                self.fused = False
+                return None
+            self._chain = chain
+        return self._chain
+
+    def _entries(self) -> list[Tensor]:
+        """The held compositions ``[M, d]``, oldest to newest."""
+        if self._history is not None:
+            return list(self._history)
+        if self._buffer is None or self._count == 0:
+            return []
+        return list(self._ring_window()[..., : self.linn.logic_dim].unbind(0))
+
+    def _ring_window(self) -> Tensor:
+        """The held entries as a time-major view ``[n, M, E]``, oldest first."""
+        width, last = self._width, (self._count - 1) % self._width
+        n = min(self._count, width)
+        return self._buffer[last + width - n + 1 : last + width + 1]
+
+    def _write(self, step: int, entry: Tensor) -> None:
+        position = step % self._width  # written twice, so that the window is one slice
+        self._buffer[position] = entry
+        self._buffer[position + self._width] = entry
+
+    def _push(self, c: Tensor, grad: bool) -> tuple[Tensor, Tensor]:
+        """Append ``c_t`` ``[M, d]``; return ``(chain^α_t, chain^0_t = c_t)``."""
+        width, linn = self._width, self.linn
+        if grad:  # differentiable: a list of compositions, stacked (copied) once per step
+            history = self._history if self._history is not None else self._entries()
+            self._history, self._buffer = (history + [c])[-width:], None
+            self._count += 1
+            return linn.chain_last(torch.stack(self._history, -2))[-1], c
+        chain = self._fused_chain()
+        extend = (lambda x: torch.cat([x, chain.extras(x)], -1)) if chain else (lambda x: x)
+        size = c.shape[-1] + (chain.width if chain else 0)
+        buffer = self._buffer
+        if buffer is None or buffer.dtype != c.dtype or buffer.shape[1:] != (c.shape[0], size):
+            entries = self._entries()  # (re)build, e.g. after a switch from the gradient path
+            # time-major [2W, M, E]: every entry is one contiguous block
+            self._buffer, self._history = c.new_empty(2 * width, c.shape[0], size), None
+            for j, entry in enumerate(entries):
+                self._write(self._count - len(entries) + j, extend(entry.to(c.dtype)))
+        self._write(self._count, extend(c))
+        self._count += 1
+        window = self._ring_window()
+        if chain is not None:
+            return chain.deepest(window), c
+        return linn.chain_last(window.transpose(0, 1))[-1], c
+
+    def _resume(self, step: Tensor | None, belief: Tensor, batch: torch.Size) -> bool:
+        """Whether this step continues the held rollout (``False``: start a fresh chain)."""
+        if step is None:
+            return False
+        low, high = (int(x) for x in step.aminmax())
+        if high == 0:
+            return False
+        last = self._last_belief
+        if (
+            low == high == self._count
+            and self._batch == batch
+            and last is not None
+            and (belief is last or (belief.shape == last.shape and torch.equal(belief, last)))
+        ):
+            return True
+        if low != high:
+            raise RuntimeError(
+                f"LogicConsistency: {STEP_KEY} ranges over {low}..{high} in this batch; partial "
+                "resets are not supported (imagination rollouts start and stop together)."
+            )
+        raise RuntimeError(
+            f"LogicConsistency: the input is at imagined step {high}, but the window this "
+            f"transform holds belongs to another rollout (at step {self._count}, batch "
+            f"{tuple(self._batch or ())}). Start each rollout from env.reset(starts) and do not "
+            "interleave rollouts of one env."
+        )
+
+    # ------------------------------------------------------------------ TorchRL hooks
+    def _reset(
+        self, tensordict: TensorDictBase | None, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is not None and not reset.all():
+            raise NotImplementedError(
+                "LogicConsistency: partial resets are not supported (imagination rollouts "
+                "start and stop together); reset the whole batch."
+            )
+        self._clear()
+        shape = tensordict_reset.batch_size
+        device = tensordict_reset.device
+        tensordict_reset.set(STEP_KEY, torch.zeros(*shape, 1, dtype=torch.int64, device=device))
+        undefined = torch.full((*shape, 1), float("nan"), device=device)
+        tensordict_reset.set(CONSISTENCY_KEY, undefined)
+        if self.depth0:
+            tensordict_reset.set(DEPTH0_KEY, undefined.clone())
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        linn, batch = self.linn, tensordict.batch_size
+        belief = self._get(tensordict, "belief")
+        next_belief = self._get(next_tensordict, "belief")
+
+        def flat(x):  # the window is kept for a flat batch [M, ...]
+            return x.reshape(-1, x.shape[-1])
+
+        state = self._get(tensordict, "state")
+        action = self._get(tensordict, "action").to(state.dtype)
+        next_features = flat(torch.cat([next_belief, self._get(next_tensordict, "state")], -1))
+        if not self._resume(tensordict.get(STEP_KEY, None), belief, batch):
+            self._clear()
+        grad = self.reward_shaping > 0 and torch.is_grad_enabled()
+        with torch.set_grad_enabled(grad), linn.deterministic_order():
+            if self._count > 0:  # E_s(f_t) was computed as E_s(f_{t+1}) at the previous step
+                v = self._v_next
+            else:
+                v = linn.embed_state(flat(torch.cat([belief, state], -1)))
+            # m_t = E_a(cat(f_t, a_t)) (Eq. 3), concatenated in one go
+            m = linn.action_embedding(flat(torch.cat([belief, state, action], -1)))
+            c = linn.logic_and(v, m)  # c_t (Eq. 8)
+            deepest, first = self._push(c, grad)  # chain^α_t, chain^0_t (Eq. 10)
+            v_next = linn.embed_state(next_features)
+            consistency = linn.sim(linn.logic_imply(deepest, v_next), linn.true_vector)
+            if self.depth0:
+                depth0 = linn.sim(linn.logic_imply(first, v_next), linn.true_vector)
+        self._v_next, self._last_belief, self._batch = v_next, next_belief, batch
+        next_tensordict.set(CONSISTENCY_KEY, consistency.reshape(*batch, 1))
+        if self.depth0:
+            next_tensordict.set(DEPTH0_KEY, depth0.reshape(*batch, 1))
+        count = torch.full((*batch, 1), self._count, dtype=torch.int64, device=state.device)
+        next_tensordict.set(STEP_KEY, count)
+        if self.reward_shaping > 0:
+            reward = self._get(next_tensordict, self.reward_key)
+            bonus = self.reward_shaping * torch.log(consistency).reshape(*batch, 1)
+            next_tensordict.set(self.reward_key, reward + bonus.to(reward.dtype))
+        return next_tensordict
+
+    def _get(self, tensordict: TensorDictBase, key) -> Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"LogicConsistency: the step's TensorDict has no entry {key!r}.")
+        return value
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key in ("state", "belief"):
+            if key not in observation_spec.keys():
+                raise KeyError(
+                    f"LogicConsistency needs an env with a {key!r} observation (an imagination "
+                    f"env); this one has {list(observation_spec.keys(True, True))}."
+                )
+        feature_dim = observation_spec["state"].shape[-1] + observation_spec["belief"].shape[-1]
+        if feature_dim != self.linn.feature_dim:
+            raise ValueError(
+                f"the env's features cat(belief, state) have {feature_dim} dims, the LINN "
+                f"expects {self.linn.feature_dim}."
+            )
+        shape, device = observation_spec.shape, observation_spec.device
+        specs = {
+            "consistency": Unbounded((*shape, 1), device=device),
+            "step": Unbounded((*shape, 1), dtype=torch.int64, device=device),
+        }
+        if self.depth0:
+            specs["consistency_depth0"] = Unbounded((*shape, 1), device=device)
+        logic = observation_spec.get("logic", None)
+        if logic is None:
+            observation_spec["logic"] = Composite(specs, shape=shape, device=device)
+        else:
+            logic.update(specs)
+        return observation_spec
+
+    # ------------------------------------------------------------------ outside an env
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Score a whole ``[..., T]`` rollout in one batch with :meth:`LINN.consistency`.
+
+        Reads root ``"belief"`` / ``"state"`` / ``"action"`` and ``("next", "belief" |
+        "state")``, uses ``features = [f_0, f_1, …, f_T]`` (the start, then every next state)
+        and writes ``("next", "logic", "consistency")`` (and the depth-0 score) as the env
+        transform would for a rollout started from a reset. No gradients unless
+        ``reward_shaping`` is set; the reward is not modified.
+        """
+        if tensordict.ndim < 1:
+            raise ValueError("LogicConsistency.forward: expected a [..., T] rollout.")
+        start = torch.cat([self._get(tensordict, "belief"), self._get(tensordict, "state")], -1)[
+            ..., :1, :
+        ]
+        following = torch.cat(
+            [self._get(tensordict, ("next", "belief")), self._get(tensordict, ("next", "state"))],
+            -1,
+        )
+        features = torch.cat([start, following], -2)
+        actions = self._get(tensordict, "action")
+        linn = self.linn
+        with torch.set_grad_enabled(self.reward_shaping > 0), linn.deterministic_order():
+            tensordict.set(
+                ("next", *CONSISTENCY_KEY), linn.consistency(features, actions)[..., None]
+            )
+            if self.depth0:
+                depth0 = linn.consistency(features, actions, depth=0)
+                tensordict.set(("next", *DEPTH0_KEY), depth0[..., None])
+        return tensordict
