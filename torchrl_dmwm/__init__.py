@@ -5,7 +5,7 @@ network (:class:`LINN`); :class:`DMWMLoss` trains both with their feedback terms
 """
 
 from torchrl_dmwm.agent import DMWMAgent
-from torchrl_dmwm.envs import make_env
+from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency, make_env
 from torchrl_dmwm.modules import (
     LINN,
     DMWMPolicy,
@@ -15,16 +15,20 @@ from torchrl_dmwm.modules import (
     make_value,
 )
 from torchrl_dmwm.objectives import DMWMLoss, DMWMOptimizers
+from torchrl_dmwm.planners import GradMPCPlanner
 
 __version__ = "0.1.0"
 
 __all__ = [
     "DMWMAgent",
+    "DMWMImaginationEnv",
     "DMWMLoss",
     "DMWMOptimizers",
     "DMWMPolicy",
     "DMWMWorldModel",
+    "GradMPCPlanner",
     "LINN",
+    "LogicConsistency",
     "make_actor",
     "make_env",
     "make_policy",

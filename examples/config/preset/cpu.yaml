@@ -1,17 +1,19 @@
 # @package _global_
-# The default: state observations, sized so that a run finishes in about 30 minutes on 2 CPU
-# cores (see the README for the measured returns and wall times).
+# The default: state observations, sized for about 30 minutes on 2 CPU cores (see the README for
+# the measured returns and wall times).
 obs: state
-total_env_steps: 60000
+total_env_steps: 50000
 seed_episodes: 5
-collect_interval: 50
+collect_interval: 30
 batch_size: 16
 batch_length: 50
 imagination_horizon: 15
 replay_size: 100000
-eval_every: 10
+eval_every: 5
 eval_episodes: 3
 checkpoint_every: 10
 consistency_horizons: [10, 30, 50, 100]
 linn:
   depth: 10
+feedback:
+  imagination_starts: 256
