@@ -142,6 +142,15 @@ def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, rando
     )
 
 
+def optimizer_step(loss, optimizer, module, grad_clip: float) -> float:
+    """Backward, clip ``module``'s gradient norm, step; returns the norm before clipping."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip).item()
+    optimizer.step()
+    return norm
+
+
 def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> dict:
     """Deterministic policy for ``eval_episodes`` episodes; consistency of imagination by H."""
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
@@ -362,25 +371,38 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         starts = batch.get("next").select("state", "belief").reshape(-1)
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             actor_td, imagined = actor_loss(starts)
-        actor_optim.zero_grad(set_to_none=True)
-        actor_td["loss_actor"].backward()
-        grad_norms["actor"] = torch.nn.utils.clip_grad_norm_(
-            agent.actor.parameters(), cfg.grad_clip
-        ).item()
-        actor_optim.step()
+        grad_norms["actor"] = optimizer_step(
+            actor_td["loss_actor"], actor_optim, agent.actor, cfg.grad_clip
+        )
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             value_td, _ = value_loss(imagined)
-        value_optim.zero_grad(set_to_none=True)
-        value_td["loss_value"].backward()
-        grad_norms["value"] = torch.nn.utils.clip_grad_norm_(
-            agent.value.parameters(), cfg.grad_clip
-        ).item()
-        value_optim.step()
+        grad_norms["value"] = optimizer_step(
+            value_td["loss_value"], value_optim, agent.value, cfg.grad_clip
+        )
         metrics = {f"train/{k}": v.item() for k, v in losses.items()}
         metrics["train/loss_actor"] = actor_td["loss_actor"].item()
         metrics["train/loss_value"] = value_td["loss_value"].item()
         metrics.update({f"train/grad_norm_{k}": v for k, v in grad_norms.items()})
         return metrics
+
+    def record_eval() -> None:
+        result = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
+        result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
+        eval_history.append(result)
+        log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
+        log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
+
+    def checkpoint() -> None:
+        counters["wall_time_s"] = previous_wall_time + time.time() - start_time
+        save_checkpoint(
+            run_dir,
+            agent=agent,
+            optimizers=optimizers,
+            counters=counters,
+            eval_history=eval_history,
+            cfg=cfg,
+            replay_buffer=replay_buffer,
+        )
 
     progress = None
     if cfg.progress:
@@ -414,22 +436,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             collector.update_policy_weights_()
 
         if counters["episodes"] % cfg.eval_every == 0:
-            result = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
-            result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
-            eval_history.append(result)
-            log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
-            log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
-        counters["wall_time_s"] = previous_wall_time + time.time() - start_time
+            record_eval()
         if counters["episodes"] % cfg.checkpoint_every == 0:
-            save_checkpoint(
-                run_dir,
-                agent=agent,
-                optimizers=optimizers,
-                counters=counters,
-                eval_history=eval_history,
-                cfg=cfg,
-                replay_buffer=replay_buffer,
-            )
+            checkpoint()
         if progress is not None:
             progress.update(data.numel() * action_repeat)
             progress.set_postfix(ret=f"{last_return:.1f}", reco=f"{last_loss:.3f}")
@@ -441,20 +450,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         progress.close()
 
     if not eval_history or eval_history[-1]["episodes"] != counters["episodes"]:
-        result = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
-        result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
-        eval_history.append(result)
-        log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
-    counters["wall_time_s"] = previous_wall_time + time.time() - start_time
-    save_checkpoint(
-        run_dir,
-        agent=agent,
-        optimizers=optimizers,
-        counters=counters,
-        eval_history=eval_history,
-        cfg=cfg,
-        replay_buffer=replay_buffer,
-    )
+        record_eval()
+    checkpoint()
     write_summary(run_dir, cfg, counters, eval_history, counters["wall_time_s"])
     return {"run_dir": str(run_dir), **counters, "final_return": eval_history[-1]["return_mean"]}
 
