@@ -203,19 +203,20 @@ def test_implications_and_consistency_match_loop(depth, steps, batch, full_actio
 
 
 @pytest.mark.parametrize("sum_depths", [True, False])
-def test_loss_terms_match_reference(sum_depths):
-    linn = make_linn(depth=4, sum_depths=sum_depths).eval()
-    features, actions = torch.randn(3, 6, F_DIM), torch.randn(3, 5, A_DIM)
+@pytest.mark.parametrize(("depth", "steps"), [(4, 6), (6, 4), (2, 9), (0, 3)])
+@pytest.mark.parametrize("cross", CROSSES)
+def test_loss_terms_match_reference(sum_depths, depth, steps, cross):
+    linn = make_linn(depth=depth, sum_depths=sum_depths, cross=cross).eval()
+    features, actions = torch.randn(3, steps, F_DIM), torch.randn(3, steps - 1, A_DIM)
     out = linn.loss(features, actions)
     expected = {"loss_logic", "loss_logic_reg", "loss_s2", "l2", "consistency"}
-    expected |= {f"r{i}" for i in range(1, 15)} | {f"logic_depth_{k}" for k in range(5)}
+    expected |= {f"r{i}" for i in range(1, 15)} | {f"logic_depth_{k}" for k in range(depth + 1)}
     assert set(out) == expected
     assert all(v.shape == () and v.dtype == torch.float32 for v in out.values())
     phi = reference_implications(linn, features, actions)
-    per_depth = (1 - linn.sim(phi, linn.true_vector) + linn.sim(phi, linn.false_vector)).mean(
-        (1, 2)
-    )
-    for k in range(5):
+    ell = 1 - linn.sim(phi, linn.true_vector) + linn.sim(phi, linn.false_vector)
+    per_depth = ell.mean((1, 2))
+    for k in range(depth + 1):
         torch.testing.assert_close(out[f"logic_depth_{k}"], per_depth[k], atol=1e-5, rtol=1e-5)
     total = per_depth.sum() if sum_depths else per_depth[-1]
     torch.testing.assert_close(out["loss_logic"], total, atol=1e-5, rtol=1e-5)
@@ -226,15 +227,18 @@ def test_loss_terms_match_reference(sum_depths):
     torch.testing.assert_close(out["consistency"], mean_sim, atol=1e-5, rtol=1e-5)
 
 
-def test_negatives_are_folded_into_the_logic_loss():
-    linn = make_linn(depth=2, negatives=3).eval()
+@pytest.mark.parametrize("sum_depths", [True, False])
+def test_negatives_are_folded_into_the_logic_loss(sum_depths):
+    linn = make_linn(depth=2, negatives=3, sum_depths=sum_depths).eval()
     features, actions = torch.randn(4, 5, F_DIM), torch.randn(4, 5, A_DIM)
     out = linn.loss(features, actions)
     assert out["logic_negatives"] > 0
-    per_depth = sum(out[f"logic_depth_{k}"] for k in range(3))
+    depths = range(3) if sum_depths else [2]
+    per_depth = sum(out[f"logic_depth_{k}"] for k in depths)
     torch.testing.assert_close(
         out["loss_logic"], per_depth + out["logic_negatives"], atol=1e-5, rtol=1e-5
     )
+    out["loss_s2"].backward()
 
 
 @pytest.mark.parametrize("cross", CROSSES)
@@ -321,15 +325,15 @@ def train_on_system(negatives: int, cross: str, steps: int = 300, seed: int = 0)
 
 
 def test_synthetic_system_negatives_separate_true_transitions():
-    # Measured AUC (this setup, 300 Adam steps, seeds 0-4): lowrank .901 .884 .866 .856 .896;
-    # bilinear .942 .940 .956 .938 .920; none .888 .895 .832 .815 .883. Seed 0 runs here.
+    # Measured AUC (this setup, 300 Adam steps, seeds 0-4): lowrank .909 .868 .889 .835 .898;
+    # bilinear .935 .928 .961 .951 .932; none .897 .900 .866 .889 .889. Seed 0 runs here.
     assert train_on_system(negatives=2, cross="lowrank") > 0.8
 
 
 def test_synthetic_system_without_negatives_runs():
     # Paper default (no negatives): only the regularisers resist the IMPLY ≡ T collapse; the AUC
-    # is reported, not asserted. Measured after 300 steps, seeds 0-4: lowrank .506-.509,
-    # bilinear .497-.505, none .497-.512, i.e. chance; this quick run uses 100 steps.
+    # is reported, not asserted. Measured after 300 steps, seeds 0-4: lowrank .499-.512,
+    # bilinear .499-.503, none .497-.504, i.e. chance; this quick run uses 100 steps.
     value = train_on_system(negatives=0, cross="lowrank", steps=100)
     print(f"AUC without negatives: {value:.3f}")
     assert 0.0 <= value <= 1.0
@@ -338,7 +342,7 @@ def test_synthetic_system_without_negatives_runs():
 @pytest.mark.slow
 @pytest.mark.parametrize("cross", CROSSES)
 def test_synthetic_system_every_cross_variant(cross):
-    # lowest of seeds 0-4 (see above): lowrank .856, bilinear .920, none .815
+    # lowest of seeds 0-4 (see above): lowrank .835, bilinear .928, none .866
     assert train_on_system(negatives=2, cross=cross) > 0.75
 
 
