@@ -325,14 +325,14 @@ def train_on_system(negatives: int, cross: str, steps: int = 300, seed: int = 0)
 
 
 def test_synthetic_system_negatives_separate_true_transitions():
-    # Measured AUC (this setup, 300 Adam steps, seeds 0-4): lowrank .909 .868 .889 .835 .898;
+    # Measured AUC (this setup, 300 Adam steps, seeds 0-4): lowrank .916 .868 .853 .846 .885;
     # bilinear .935 .928 .961 .951 .932; none .897 .900 .866 .889 .889. Seed 0 runs here.
     assert train_on_system(negatives=2, cross="lowrank") > 0.8
 
 
 def test_synthetic_system_without_negatives_runs():
     # Paper default (no negatives): only the regularisers resist the IMPLY ≡ T collapse; the AUC
-    # is reported, not asserted. Measured after 300 steps, seeds 0-4: lowrank .499-.512,
+    # is reported, not asserted. Measured after 300 steps, seeds 0-4: lowrank .500-.512,
     # bilinear .499-.503, none .497-.504, i.e. chance; this quick run uses 100 steps.
     value = train_on_system(negatives=0, cross="lowrank", steps=100)
     print(f"AUC without negatives: {value:.3f}")
@@ -342,7 +342,7 @@ def test_synthetic_system_without_negatives_runs():
 @pytest.mark.slow
 @pytest.mark.parametrize("cross", CROSSES)
 def test_synthetic_system_every_cross_variant(cross):
-    # lowest of seeds 0-4 (see above): lowrank .835, bilinear .928, none .866
+    # lowest of seeds 0-4 (see above): lowrank .846, bilinear .928, none .866
     assert train_on_system(negatives=2, cross=cross) > 0.75
 
 

@@ -184,10 +184,20 @@ class BinaryOperator(nn.Module):
     def _joint(self, x: Tensor, y: Tensor, swap: Tensor | None) -> Tensor:
         if swap is not None:
             x, y = torch.where(swap, y, x), torch.where(swap, x, y)
-        out = self.mlp(torch.cat([x, y], dim=-1))
-        if self.cross is not None:
-            out = out + self.cross(x, y).to(out.dtype)
-        return out
+        z = torch.cat([x, y], dim=-1)
+        if not isinstance(self.cross, LowRankCross):
+            out = self.mlp(z)
+            return out if self.cross is None else out + self.cross(x, y).to(out.dtype)
+        # one GEMM for the first layer and the low-rank projections: [W1; U 0; 0 V] [x; y]
+        first, cross, d = self.mlp[0], self.cross, self.dim
+        u, v = cross.left.weight, cross.right.weight
+        weight = torch.cat([first.weight, F.pad(u, (0, d)), F.pad(v, (d, 0))])
+        bias = F.pad(first.bias, (0, u.shape[0] + v.shape[0]))
+        pre, left, right = F.linear(z, weight, bias).split(
+            [self.hidden, u.shape[0], v.shape[0]], -1
+        )
+        out = self.mlp[2](self.mlp[1](pre))
+        return out + cross.out(left * right).to(out.dtype)
 
     def _split(self, x: Tensor, y: Tensor, shape: torch.Size, swap, index=None) -> Tensor:
         first, d = self.mlp[0], self.dim
