@@ -41,12 +41,18 @@ from torchrl_dmwm.modules.logic import LINN  # noqa: E402
 
 try:  # run as ``python -m benchmarks.bench_linn`` or imported by the combined benchmark
     from benchmarks.torchrl_reference import (
+        interleaved_times,
         make_dreamer_v1,
         make_imagination_starts,
         make_replay_batch,
     )
 except ImportError:  # run as ``python benchmarks/bench_linn.py``
-    from torchrl_reference import make_dreamer_v1, make_imagination_starts, make_replay_batch
+    from torchrl_reference import (
+        interleaved_times,
+        make_dreamer_v1,
+        make_imagination_starts,
+        make_replay_batch,
+    )
 
 __all__ = ["add_arguments", "loop_loss", "run", "main"]
 
@@ -205,20 +211,6 @@ def quality_rows(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def _rounds(fns: dict, rounds: int, warmup: int = 1, clock=time.perf_counter) -> dict:
-    """Times every callable once per round, interleaved, so that all see the same load."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    times = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            start = clock()
-            fn()
-            times[name].append(clock() - start)
-    return times
-
-
 def run(args: argparse.Namespace | None = None) -> list[dict]:
     """Runs the LINN section; returns table rows.
 
@@ -287,7 +279,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             fns["loop"] = loop_backward
         if args.bf16:
             fns["bf16"] = bf16_backward
-        t = _rounds(fns, args.loop_repeats if not args.no_loop else args.repeats, clock=clock)
+        t = interleaved_times(fns, args.loop_repeats if not args.no_loop else args.repeats, clock=clock)
         rows.append(_row("batched loss fwd+bwd", cross, med(t["batched"]), None, None, None, None))
         if not args.no_loop:
             diff = _check_same_maths(linn, features, actions)
@@ -318,7 +310,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             )
 
         fns = {"s2 update": s2_update, "s2 update + posterior feedback": s2_with_feedback}
-        t = _rounds({**fns, **torchrl}, args.repeats, clock=clock)
+        t = interleaved_times({**fns, **torchrl}, args.repeats, clock=clock)
         if torchrl:
             total = [a + b for a, b in zip(*(t[k] for k in torchrl), strict=True)]
             for k in torchrl:

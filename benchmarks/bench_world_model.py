@@ -10,12 +10,16 @@ convolutions; its loss values are compared with the fp32 ones on the same batch 
 
     python benchmarks/bench_world_model.py               # 16x50 and 50x64, state and pixels
     python benchmarks/bench_world_model.py --quick       # 16x50 only
+
+The three variants are timed round by round (TorchRL, fp32, bf16, then again), medians over
+``--repeats`` rounds (5x that for state, 2x for 16x50 pixels), so all see the same load.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 from functools import partial
 from pathlib import Path
@@ -27,7 +31,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
-from benchmarks.torchrl_reference import make_dreamer_v1, make_replay_batch, median_time  # noqa: E402
+from benchmarks.torchrl_reference import (  # noqa: E402
+    interleaved_times,
+    make_dreamer_v1,
+    make_replay_batch,
+)
 from torchrl_dmwm import LINN, DMWMLoss, DMWMOptimizers, DMWMWorldModel  # noqa: E402
 
 MODEL_TERMS = ("loss_model_dyn", "loss_model_rep", "loss_model_reco", "loss_model_reward")
@@ -82,12 +90,19 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
         for batch_size, steps in sizes:
             data = make_replay_batch(batch_size, steps, pixels=pixels)
             ours = our_batch(data, pixels)
-            repeats = args.repeats
-            if pixels and batch_size == 50:
-                repeats = max(2, repeats - 1)
-            torchrl_s = median_time(partial(reference.world_model_update, data), repeats=repeats)
-            fp32_s = median_time(partial(step, ours, False), repeats=repeats)
-            bf16_s = median_time(partial(step, ours, True), repeats=repeats)
+            # cheap cases get more rounds: their ratios are the noisiest
+            rounds = args.repeats * (5 if not pixels else 2 if batch_size == 16 else 1)
+            times = interleaved_times(
+                {
+                    "torchrl": partial(reference.world_model_update, data),
+                    "fp32": partial(step, ours, False),
+                    "bf16": partial(step, ours, True),
+                },
+                rounds,
+            )
+            torchrl_s, fp32_s, bf16_s = (
+                statistics.median(times[k]) for k in ("torchrl", "fp32", "bf16")
+            )
             # loss agreement: same parameters, batch and noise, with and without bf16
             loss.eval()
             with torch.no_grad():

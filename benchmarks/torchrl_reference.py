@@ -400,6 +400,25 @@ def median_time(fn: Callable[[], object], *, repeats: int = 5, warmup: int = 1) 
     return Timing(statistics.median(runs), runs)
 
 
+def interleaved_times(
+    fns: dict[str, Callable[[], object]],
+    rounds: int,
+    warmup: int = 1,
+    clock: Callable[[], float] = time.perf_counter,
+) -> dict[str, list[float]]:
+    """Times every callable once per round, interleaved, so that all see the same load."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            start = clock()
+            fn()
+            times[name].append(clock() - start)
+    return times
+
+
 def time_world_model_update(
     batch: int = 50,
     steps: int = 64,

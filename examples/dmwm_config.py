@@ -39,7 +39,8 @@ class LinnConfig:
     cross: str = "lowrank"  # AND/OR cross term: lowrank | bilinear | none
     kappa: float = 1.0  # Sim sharpness
     negatives: int = 0  # mismatched next states per step (0: the paper)
-    lr: float = 1e-2  # SGD learning rate
+    optimizer: str = "sgd"  # sgd (the paper) | adam
+    lr: float | None = None  # None: 1e-2 for sgd, 1e-3 for adam
     weight_decay: float = 1e-5  # the parameter part of Eq. 13
 
 

@@ -310,6 +310,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         model_loss,
         model_lr=cfg.world_model.lr,
         model_eps=cfg.world_model.eps,
+        logic_optimizer=cfg.linn.optimizer,
         logic_lr=cfg.linn.lr,
         logic_weight_decay=cfg.linn.weight_decay,
         transition_lr=cfg.world_model.lr,

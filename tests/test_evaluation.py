@@ -24,6 +24,7 @@ from torchrl_dmwm.evaluation import (
     filter_posterior,
     find_runs,
     global_chain_diagnostic,
+    logic_discrimination,
     logic_heatmap,
     observation_target,
     open_loop_error,
@@ -222,6 +223,36 @@ class TestMetrics:
         assert all(math.isfinite(v) for v in small.values())
         chain = global_chain_diagnostic(agent.linn, features, actions)
         assert LOW <= chain["mean"] <= HIGH and chain["std"] >= 0
+
+    def test_logic_discrimination(self, trained):
+        class StepScorer(torch.nn.Module):
+            """Scores a transition by how close it is to ``f_{t+1} = f_t + 1``."""
+
+            kappa = 1.0
+
+            def __init__(self, constant=None):
+                super().__init__()
+                self.constant = constant
+
+            def consistency(self, features, actions):
+                step = features[:, 1:] - features[:, :-1] - 1
+                score = torch.sigmoid(-step.abs().sum(-1))
+                return score if self.constant is None else torch.full_like(score, self.constant)
+
+        features = torch.arange(6.0)[None, :, None] + 10 * torch.arange(8.0)[:, None, None]
+        features = features.expand(8, 6, 3)
+        actions = torch.zeros(8, 5, 1)
+        # a true last transition scores 0.5, any other trajectory's final state far less
+        exact = logic_discrimination(StepScorer(), features, actions, seed=3)
+        assert exact["auc"] == 1.0 and exact["true"] == 0.5 and exact["mismatched"] < 1e-6
+        assert exact["saturated"] == 0.0
+        collapsed = logic_discrimination(StepScorer(HIGH), features, actions)
+        assert collapsed["auc"] == 0.5 and collapsed["saturated"] == 1.0
+        agent, episodes = trained
+        real = logic_discrimination(agent.linn, *posterior_transitions(agent.world_model, episodes))
+        assert 0.0 <= real["auc"] <= 1.0 and LOW <= real["true"] <= HIGH
+        with pytest.raises(ValueError, match="N >= 2"):
+            logic_discrimination(agent.linn, features[:1], actions[:1])
 
     @pytest.mark.parametrize("source", ["imagination", "posterior"])
     def test_logic_heatmap(self, trained, source):

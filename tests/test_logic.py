@@ -228,6 +228,46 @@ def test_loss_terms_match_reference(sum_depths, depth, steps, cross):
 
 
 @pytest.mark.parametrize("sum_depths", [True, False])
+@pytest.mark.parametrize("negatives", [0, 2])
+def test_logic_loss_is_the_loss_without_regularisers(sum_depths, negatives):
+    linn = make_linn(depth=3, sum_depths=sum_depths, negatives=negatives).eval()
+    features = torch.randn(3, 6, F_DIM, requires_grad=True)
+    actions = torch.randn(3, 5, A_DIM)
+    torch.manual_seed(1)  # same derangement of the negatives in both calls
+    full = linn.loss(features, actions)
+    torch.manual_seed(1)
+    logic = linn.logic_loss(features, actions)
+    expected = {"loss_logic", "consistency"} | ({"logic_negatives"} if negatives else set())
+    assert set(logic) == expected
+    for key in expected:
+        torch.testing.assert_close(logic[key], full[key])
+    torch.testing.assert_close(logic["consistency"], linn.consistency(features, actions).mean())
+    (grad,) = torch.autograd.grad(logic["loss_logic"], features)
+    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+
+
+def test_implication_and_conjoin_give_consistency_and_global_chain():
+    linn = make_linn(depth=2).eval()
+    features, actions = torch.randn(4, 7, F_DIM), torch.randn(4, 6, A_DIM)
+    phi = linn.implication(features, actions)
+    assert phi.shape == (4, 6, D)
+    torch.testing.assert_close(linn.sim(phi, linn.true_vector), linn.consistency(features, actions))
+    chain = linn.conjoin(phi)
+    assert chain.shape == (4, D)
+    # the balanced fold of 6 = ((0 ∧ 1) ∧ (2 ∧ 3)) ∧ (4 ∧ 5)
+    a = linn.logic_and
+    pairs = [a(phi[:, i], phi[:, i + 1]) for i in (0, 2, 4)]
+    torch.testing.assert_close(chain, a(a(pairs[0], pairs[1]), pairs[2]))
+    torch.testing.assert_close(
+        linn.global_chain(features, actions), linn.sim(chain, linn.true_vector)
+    )
+    with pytest.raises(ValueError, match="depth must be >= 0"):
+        linn.implication(features, actions, depth=-1)
+    with pytest.raises(ValueError, match="x must have last dim"):
+        linn.conjoin(torch.randn(3, D + 1))
+
+
+@pytest.mark.parametrize("sum_depths", [True, False])
 def test_negatives_are_folded_into_the_logic_loss(sum_depths):
     linn = make_linn(depth=2, negatives=3, sum_depths=sum_depths).eval()
     features, actions = torch.randn(4, 5, F_DIM), torch.randn(4, 5, A_DIM)

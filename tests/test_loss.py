@@ -349,6 +349,23 @@ class TestTraining:
         assert not moved("actor")
         assert all(p.grad is None for p in loss.parameters())
 
+    @pytest.mark.parametrize(("name", "cls", "lr"), [("sgd", "SGD", 1e-2), ("adam", "Adam", 1e-3)])
+    def test_logic_optimizer_choice(self, name, cls, lr):
+        loss, _, linn, _ = make_loss()
+        optim = DMWMOptimizers(loss, logic_optimizer=name)
+        logic = optim.optimizers["logic"]
+        assert type(logic).__name__ == cls
+        assert logic.param_groups[0]["lr"] == lr
+        assert logic.param_groups[0]["weight_decay"] == 1e-5
+        assert DMWMOptimizers(loss, logic_optimizer=name, logic_lr=0.5).optimizers[
+            "logic"
+        ].param_groups[0]["lr"] == 0.5
+        before = [p.clone() for p in linn.parameters()]
+        optim.step(loss(make_batch()))
+        assert any(not torch.equal(a, b) for a, b in zip(before, linn.parameters(), strict=True))
+        with pytest.raises(ValueError, match="logic_optimizer must be one of"):
+            DMWMOptimizers(loss, logic_optimizer="rmsprop")
+
     def test_short_optimisation_lowers_every_loss_term(self):
         torch.manual_seed(0)
         loss, wm, linn, _ = make_loss(free_nats=0.0, imagination_horizon=4)

@@ -16,6 +16,8 @@ is the posterior at ``o_{t+1}``, and ``action[t + 1]`` is the action taken from 
   actions. It does not use LINN, so it compares any two world models.
 - :func:`regulariser_satisfaction` and :func:`global_chain_diagnostic`: how well LINN's operators
   obey the logic laws r1–r14 and the global chain (Eq. 11) on held-out posterior features.
+- :func:`logic_discrimination`: whether LINN tells a true next state from a mismatched one (the
+  AUC of their consistencies); 0.5 means it has collapsed to ``IMPLY ≡ T``.
 - :func:`logic_heatmap`: the data of the paper's Figure 3 (:meth:`LINN.interpret`).
 """
 
@@ -42,6 +44,7 @@ __all__ = [
     "filter_posterior",
     "global_chain_diagnostic",
     "imagine",
+    "logic_discrimination",
     "logic_heatmap",
     "observation_target",
     "open_loop_error",
@@ -504,6 +507,57 @@ def global_chain_diagnostic(linn: LINN, features: Tensor, actions: Tensor) -> di
     with _eval_mode(linn):
         score = linn.global_chain(features, actions).float().reshape(-1)
     return {"mean": float(score.mean()), "std": float(score.std(unbiased=False))}
+
+
+def auc(positives: Tensor, negatives: Tensor) -> float:
+    """Mann-Whitney AUC ``P(pos > neg) + P(pos == neg) / 2`` of two score samples."""
+    pos, neg = positives.reshape(-1, 1).float(), negatives.reshape(1, -1).float()
+    return float((pos > neg).float().mean() + 0.5 * (pos == neg).float().mean())
+
+
+@torch.no_grad()
+def logic_discrimination(
+    linn: LINN, features: Tensor, actions: Tensor, *, seed: int = 0
+) -> dict[str, float]:
+    """Does LINN score a true last transition above one with a mismatched next state?
+
+    The last step of every trajectory is scored twice by :meth:`LINN.consistency` (deepest
+    chain): as observed, and with its final features replaced by another trajectory's (a random
+    derangement). A LINN that has collapsed to ``IMPLY ≡ T`` scores both alike (AUC 0.5) even
+    when its consistency is at the ``sigmoid(kappa)`` ceiling.
+
+    Args:
+        linn: the :class:`LINN`.
+        features: ``[N, T, F]`` with ``N >= 2``.
+        actions: ``[N, T - 1, A]`` or ``[N, T, A]``.
+        seed: seeds the derangement.
+
+    Returns:
+        ``{"auc", "true", "mismatched", "saturated"}``: the AUC, both mean consistencies, and the
+        fraction of true scores within 1e-3 of the ceiling ``sigmoid(kappa)``.
+    """
+    if features.ndim != 3 or features.shape[0] < 2:
+        raise ValueError(
+            f"logic_discrimination needs [N >= 2, T, F] features, got {tuple(features.shape)}."
+        )
+    count = features.shape[0]
+    generator = torch.Generator().manual_seed(seed)
+    shift = torch.randint(1, count, (), generator=generator)
+    order = torch.randperm(count, generator=generator)
+    donor = torch.empty_like(order)
+    donor[order] = order.roll(-int(shift))  # no trajectory keeps its own final state
+    mismatched = features.clone()
+    mismatched[:, -1] = features[donor.to(features.device), -1]
+    with _eval_mode(linn):
+        true = linn.consistency(features, actions)[:, -1].float()
+        wrong = linn.consistency(mismatched, actions)[:, -1].float()
+    ceiling = torch.sigmoid(torch.tensor(float(linn.kappa)))
+    return {
+        "auc": auc(true, wrong),
+        "true": float(true.mean()),
+        "mismatched": float(wrong.mean()),
+        "saturated": float((true > ceiling - 1e-3).float().mean()),
+    }
 
 
 @torch.no_grad()

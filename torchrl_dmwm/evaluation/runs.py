@@ -31,6 +31,7 @@ from torchrl_dmwm.evaluation.metrics import (
     DEFAULT_HORIZONS,
     consistency_per_episode,
     global_chain_diagnostic,
+    logic_discrimination,
     logic_heatmap,
     open_loop_error,
     posterior_transitions,
@@ -54,7 +55,7 @@ EVALUATION_FILE = "evaluation.json"
 HEATMAP_FILE = "evaluation_heatmap.npy"
 #: The evaluation env is seeded with ``config seed + HELD_OUT_SEED_OFFSET`` unless told otherwise.
 HELD_OUT_SEED_OFFSET = 10_000
-EVALUATION_VERSION = 1
+EVALUATION_VERSION = 2
 
 
 # ---------------------------------------------------------------------------- discovery, loading
@@ -292,6 +293,10 @@ def evaluate_run(
     features, actions = posterior_transitions(agent.world_model, episodes)
     result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
     result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
+    if features.shape[0] >= 2:
+        result["logic_discrimination"] = logic_discrimination(
+            agent.linn, features, actions, seed=seed
+        )
     heatmap = None
     (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
     if agent.linn.depth >= 1:

@@ -13,6 +13,7 @@ Dtypes: under ``torch.autocast("cpu", torch.bfloat16)`` logic vectors are bf16, 
 from __future__ import annotations
 
 import contextlib
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -270,27 +271,31 @@ class LINN(nn.Module):
             actions: ``[..., T, A]`` or ``[..., T-1, A]``.
             depth: chain depth (any ``>= 0``); ``None`` uses :attr:`depth`.
         """
-        depth = self.depth if depth is None else depth
-        if depth < 0:
-            raise ValueError(f"depth must be >= 0, got {depth}")
-        return self.sim(self._deepest_implication(features, actions, depth), self.true_vector)
+        return self.sim(self.implication(features, actions, depth=depth), self.true_vector)
 
     def _imply_gathered(self, x: Tensor, y: Tensor, index: Tensor) -> Tensor:
         """``IMPLY(x, y.index_select(-2, index))`` without materialising the gathered ``y``."""
         return self.or_op(self.not_op(x), y, index)
 
-    def _deepest_implication(self, features: Tensor, actions: Tensor, depth: int) -> Tensor:
-        """``φ^depth_t`` only, ``[..., T-1, d]``."""
+    def implication(self, features: Tensor, actions: Tensor, *, depth: int | None = None) -> Tensor:
+        """Deepest implication ``φ^depth_t`` per transition (Eq. 10), ``[..., T-1, d]``.
+
+        :meth:`consistency` is ``Sim(φ, T)`` of it and :meth:`conjoin` folds it into the global
+        chain, so callers needing both compute it once.
+        """
+        depth = self.depth if depth is None else depth
+        if depth < 0:
+            raise ValueError(f"depth must be >= 0, got {depth}")
         v, _, c = self._embed_trajectory(features, actions)
         return self.logic_imply(self._deepest(self._blocks(c, depth)), v[..., 1:, :])
 
-    def global_chain(self, features: Tensor, actions: Tensor) -> Tensor:
-        """Diagnostic of Eq. 11: ``Sim(φ_0 ∧ … ∧ φ_{T-2}, T)`` at the deepest depth, ``[...]``.
+    def conjoin(self, x: Tensor) -> Tensor:
+        """``x_0 ∧ … ∧ x_{n-1}`` over dim ``-2`` as a balanced pairwise fold, ``[..., d]``.
 
-        The conjunction is a balanced pairwise fold over time (``ceil(log2(T-1))`` batched AND
-        calls; the last element of an odd-length level is carried up unchanged).
+        ``ceil(log2(n))`` batched AND calls; the last element of an odd-length level is carried
+        up unchanged.
         """
-        x = self._deepest_implication(features, actions, self.depth)
+        self._check_dim(x, self.logic_dim, "x")
         while x.shape[-2] > 1:
             length = x.shape[-2]
             pairs = self.logic_and(x[..., 0 : length - 1 : 2, :], x[..., 1:length:2, :])
@@ -299,7 +304,11 @@ class LINN(nn.Module):
                 if length % 2
                 else pairs
             )
-        return self.sim(x[..., 0, :], self.true_vector)
+        return x[..., 0, :]
+
+    def global_chain(self, features: Tensor, actions: Tensor) -> Tensor:
+        """Diagnostic of Eq. 11: ``Sim(φ_0 ∧ … ∧ φ_{T-2}, T)`` at the deepest depth, ``[...]``."""
+        return self.sim(self.conjoin(self.implication(features, actions)), self.true_vector)
 
     # ------------------------------------------------------------------ regularisers (§3)
     def regularisers(self, vectors: Tensor) -> dict[str, Tensor]:
@@ -362,6 +371,55 @@ class LINN(nn.Module):
         return torch.cat([g.to(dtype) for g in picked])
 
     # ------------------------------------------------------------------ System 2 loss (Eq. 12-14)
+    def logic_loss(self, features: Tensor, actions: Tensor) -> dict[str, Tensor]:
+        """The logic loss alone (Eq. 12, with negatives if set), without the regularisers.
+
+        One embedding and one chain fold give the loss and the consistency: this is the term
+        the imagination feedback of Algorithm 1 backpropagates into System 1, at about the cost
+        of :meth:`consistency`.
+
+        Returns:
+            Differentiable ``loss_logic``; detached ``consistency`` (mean ``C(φ^depth_t)``) and,
+            with negatives, ``logic_negatives``.
+        """
+        v, _, c = self._embed_trajectory(features, actions)
+        fold = self._logic_fold(v, c)
+        out = {"loss_logic": fold.loss_logic, "consistency": fold.consistency}
+        if fold.negatives is not None:
+            out["logic_negatives"] = fold.negatives
+        return out
+
+    def _logic_fold(self, v: Tensor, c: Tensor) -> _LogicFold:
+        """Eq. 12 over the chain of ``c`` with next states ``v[..., 1:, :]``."""
+        steps, depth = c.shape[-2], self.depth
+        blocks = self._blocks(c, depth)
+        layout = _Layout(steps, len(blocks), depth, c.device)
+        packed = torch.cat(blocks, -2)  # every distinct conjunction once, [..., P, d]
+        v_next = v[..., 1:, :]
+        if self.sum_depths:  # IMPLY once per distinct (depth, t), weighted by its multiplicity
+            x, index, weights = packed, layout.time, layout.weights
+        else:
+            x, index, weights = self._deepest(blocks), None, None
+        not_x = self.logic_not(x)
+        phi = self.or_op(not_x, v_next, index)
+        cos_t, cos_f = self._cosines(phi, self.true_vector, self.false_vector).unbind(-1)
+        s_t = torch.sigmoid(self.kappa * cos_t)
+        per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
+        loss_logic = layout.weighted_mean(per_entry, weights)
+        negatives = None
+        if self.negatives > 0 and v_next[..., 0].numel() >= 2:
+            wrong = self._mismatched(v_next)  # [negatives, ..., T-1, d]
+            cos_neg = self._cosines(self.or_op(not_x, wrong, index), self.true_vector)[..., 0]
+            logsig = nn.functional.logsigmoid
+            bce = -logsig(self.kappa * cos_t) - logsig(-self.kappa * cos_neg).mean(0)
+            negatives = layout.weighted_mean(bce, weights)
+            loss_logic = loss_logic + negatives
+            negatives = negatives.detach()
+        deepest = s_t if weights is None else s_t.index_select(-1, layout.deepest)
+        return _LogicFold(
+            loss_logic, negatives, deepest.detach().mean(), per_entry, packed, layout, weights
+        )
+
     def loss(self, features: Tensor, actions: Tensor) -> dict[str, Tensor]:
         """System 2 loss ``L_S2`` (Eq. 14) with every term and diagnostic.
 
@@ -390,49 +448,31 @@ class LINN(nn.Module):
             and, with negatives, ``logic_negatives``.
         """
         v, m, c = self._embed_trajectory(features, actions)
-        steps, depth = c.shape[-2], self.depth
-        blocks = self._blocks(c, depth)
-        layout = _Layout(steps, len(blocks), depth, c.device)
-        packed = torch.cat(blocks, -2)  # every distinct conjunction once, [..., P, d]
-        v_next = v[..., 1:, :]
-        if self.sum_depths:  # IMPLY once per distinct (depth, t), weighted by its multiplicity
-            x, index, weights = packed, layout.time, layout.weights
-        else:
-            x, index, weights = self._deepest(blocks), None, None
-        not_x = self.logic_not(x)
-        phi = self.or_op(not_x, v_next, index)
-        cos_t, cos_f = self._cosines(phi, self.true_vector, self.false_vector).unbind(-1)
-        s_t = torch.sigmoid(self.kappa * cos_t)
-        per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
-        loss_logic = layout.weighted_mean(per_entry, weights)
+        fold = self._logic_fold(v, c)
         out: dict[str, Tensor] = {}
-        if self.negatives > 0 and v_next[..., 0].numel() >= 2:
-            wrong = self._mismatched(v_next)  # [negatives, ..., T-1, d]
-            cos_neg = self._cosines(self.or_op(not_x, wrong, index), self.true_vector)[..., 0]
-            logsig = nn.functional.logsigmoid
-            bce = -logsig(self.kappa * cos_t) - logsig(-self.kappa * cos_neg).mean(0)
-            negatives = layout.weighted_mean(bce, weights)
-            loss_logic = loss_logic + negatives
-            out["logic_negatives"] = negatives.detach()
-        regs = self.regularisers(self._regulariser_set([v, m, packed]))
+        if fold.negatives is not None:
+            out["logic_negatives"] = fold.negatives
+        regs = self.regularisers(self._regulariser_set([v, m, fold.packed]))
         l_reg = torch.stack(list(regs.values())).mean()
         flat = torch.cat([v.reshape(-1, self.logic_dim), m.reshape(-1, self.logic_dim)])
         l2 = flat.float().square().sum(-1).mean()
         loss_reg = self.beta_reg * l_reg + self.beta_l2 * l2
-        out.update(loss_logic=loss_logic, loss_logic_reg=loss_reg, loss_s2=loss_logic + loss_reg)
+        out.update(
+            loss_logic=fold.loss_logic, loss_logic_reg=loss_reg, loss_s2=fold.loss_logic + loss_reg
+        )
         out["l2"] = l2.detach()
         out.update({k: r.detach() for k, r in regs.items()})
-        if weights is None:  # per-depth metrics still reported: forward only
+        out["consistency"] = fold.consistency
+        layout = fold.layout
+        if fold.weights is None:  # per-depth metrics still reported: forward only
             with torch.no_grad():
-                phi = self._imply_gathered(packed, v_next, layout.time)
+                phi = self._imply_gathered(fold.packed, v[..., 1:, :], layout.time)
                 all_t = self.sim(phi, self.true_vector)
                 per_entry_all = (1 - all_t) + self.sim(phi, self.false_vector)
-            out["consistency"] = s_t.mean().detach()
         else:
-            per_entry_all = per_entry.detach()
-            out["consistency"] = s_t.detach().index_select(-1, layout.deepest).mean()
-        per_depth = self._repeat_last(layout.per_depth(per_entry_all), depth + 1)
-        out.update({f"logic_depth_{k}": per_depth[k] for k in range(depth + 1)})
+            per_entry_all = fold.per_entry.detach()
+        per_depth = self._repeat_last(layout.per_depth(per_entry_all), self.depth + 1)
+        out.update({f"logic_depth_{k}": per_depth[k] for k in range(self.depth + 1)})
         return out
 
     @staticmethod
@@ -525,6 +565,18 @@ class LINN(nn.Module):
             f"depth={self.depth}, cross={self.cross_type!r}, kappa={self.kappa}, "
             f"negatives={self.negatives}, sum_depths={self.sum_depths}"
         )
+
+
+class _LogicFold(NamedTuple):
+    """What :meth:`LINN._logic_fold` computes, shared by :meth:`LINN.loss` and :meth:`LINN.logic_loss`."""
+
+    loss_logic: Tensor
+    negatives: Tensor | None
+    consistency: Tensor
+    per_entry: Tensor
+    packed: Tensor
+    layout: _Layout
+    weights: Tensor | None
 
 
 class _Layout:

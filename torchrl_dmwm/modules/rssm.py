@@ -120,10 +120,13 @@ class RSSMPosteriorRollout(TensorDictModuleBase):
             return lambda belief, t: self.posterior(belief, embedding[..., t, :])
         weight_belief = first.weight[:, :belief_dim]
         embedded = torch.nn.functional.linear(embedding, first.weight[:, belief_dim:], first.bias)
+        # unbind once: its backward is one stack, where indexing per step would allocate and
+        # zero-fill a full-size gradient at every step
+        embedded = embedded.unbind(-2)
         rest = projector[1:]
 
         def step(belief: torch.Tensor, t: int):
-            hidden = torch.nn.functional.linear(belief, weight_belief) + embedded[..., t, :]
+            hidden = torch.nn.functional.linear(belief, weight_belief) + embedded[t]
             mean, std = rest(hidden)
             return mean, std, mean + torch.randn_like(std) * std
 

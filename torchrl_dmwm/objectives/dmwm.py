@@ -345,12 +345,14 @@ class DMWMLoss(LossModule):
             if name.startswith("r") or name.startswith("logic_"):
                 out[f"logic_{name}" if name.startswith("r") else name] = value
         with hold_out_net(self.linn):
-            consistency = self.linn.consistency(features, actions.detach())
+            phi = self.linn.implication(features, actions.detach())
+            consistency = self.linn.sim(phi, self.linn.true_vector)
             out["loss_feedback_posterior"] = (
                 -self.feedback_posterior_weight * consistency.clamp_min(1e-6).log().mean()
             )
             with torch.no_grad():
-                out["global_chain"] = self.linn.global_chain(features, actions).mean()
+                chain = self.linn.conjoin(phi.detach())
+                out["global_chain"] = self.linn.sim(chain, self.linn.true_vector).mean()
         out["consistency_posterior"] = consistency.detach().mean()
         return out
 
@@ -376,10 +378,8 @@ class DMWMLoss(LossModule):
         features = torch.stack(features, -2)
         actions = torch.stack(actions, -2)
         with hold_out_net(self.linn):
-            loss = self.linn.loss(features, actions)["loss_logic"]
-            with torch.no_grad():
-                consistency = self.linn.consistency(features, actions).mean()
+            logic = self.linn.logic_loss(features, actions)
         return {
-            "loss_feedback_imagination": self.feedback_imagination_weight * loss,
-            "consistency_imagination": consistency,
+            "loss_feedback_imagination": self.feedback_imagination_weight * logic["loss_logic"],
+            "consistency_imagination": logic["consistency"],
         }

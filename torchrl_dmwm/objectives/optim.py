@@ -4,7 +4,8 @@
 
 - ``"model"``: System 1 (all world-model parameters), Adam lr 1e-3 eps 1e-4 (Table 3), on
   ``loss_model_*`` + ``loss_feedback_posterior``;
-- ``"logic"``: LINN, SGD lr 1e-2 (DESIGN.md §2), on ``loss_logic`` + ``loss_logic_reg``;
+- ``"logic"``: LINN, SGD lr 1e-2 (DESIGN.md §2) or Adam lr 1e-3, on ``loss_logic`` +
+  ``loss_logic_reg``;
 - ``"transition"``: the prior MLPs and GRU, Adam, on ``loss_feedback_imagination``.
 
 Gradients of every group are taken before any parameter moves (the transition parameters
@@ -19,9 +20,12 @@ from tensordict import TensorDictBase
 
 from torchrl_dmwm.objectives.dmwm import DMWMLoss
 
+#: LINN optimiser class and default learning rate by name.
+_LOGIC_OPTIMIZERS = {"sgd": (torch.optim.SGD, 1e-2), "adam": (torch.optim.Adam, 1e-3)}
+
 
 class DMWMOptimizers:
-    """Adam for System 1, SGD for LINN and Adam for the transition feedback (Algorithm 1).
+    """Adam for System 1, SGD (or Adam) for LINN and Adam for the transition feedback (Alg. 1).
 
     Args:
         loss_module: the :class:`DMWMLoss` whose world model and LINN are optimised.
@@ -29,7 +33,10 @@ class DMWMOptimizers:
     Keyword Args:
         model_lr: System 1 learning rate (Table 3: 1e-3).
         model_eps: System 1 Adam epsilon (Table 3: 1e-4).
-        logic_lr: LINN SGD learning rate (1e-2).
+        logic_optimizer: ``"sgd"`` (the paper's) or ``"adam"`` for LINN. Measured on real
+            posterior features (``benchmarks/linn_on_replay.py``), SGD at 1e-2 leaves LINN at
+            chance discrimination after 1000 steps where Adam at 1e-3 learns.
+        logic_lr: LINN learning rate; ``None`` is 1e-2 for SGD and 1e-3 for Adam.
         logic_weight_decay: LINN weight decay, the parameter part of Eq. 13 (β_ℓ2 = 1e-5).
         transition_lr: learning rate of the imagination feedback on the transition model.
         transition_eps: its Adam epsilon.
@@ -46,7 +53,8 @@ class DMWMOptimizers:
         *,
         model_lr: float = 1e-3,
         model_eps: float = 1e-4,
-        logic_lr: float = 1e-2,
+        logic_optimizer: str = "sgd",
+        logic_lr: float | None = None,
         logic_weight_decay: float = 1e-5,
         transition_lr: float = 1e-3,
         transition_eps: float = 1e-4,
@@ -58,10 +66,18 @@ class DMWMOptimizers:
             "logic": [p for p in linn.parameters() if p.requires_grad],
             "transition": [p for p in world_model.transition_parameters() if p.requires_grad],
         }
+        if logic_optimizer not in _LOGIC_OPTIMIZERS:
+            raise ValueError(
+                f"logic_optimizer must be one of {sorted(_LOGIC_OPTIMIZERS)}, got "
+                f"{logic_optimizer!r}."
+            )
+        logic_class, default_lr = _LOGIC_OPTIMIZERS[logic_optimizer]
         self.optimizers = {
             "model": torch.optim.Adam(self.params["model"], lr=model_lr, eps=model_eps),
-            "logic": torch.optim.SGD(
-                self.params["logic"], lr=logic_lr, weight_decay=logic_weight_decay
+            "logic": logic_class(
+                self.params["logic"],
+                lr=default_lr if logic_lr is None else logic_lr,
+                weight_decay=logic_weight_decay,
             ),
             "transition": torch.optim.Adam(
                 self.params["transition"], lr=transition_lr, eps=transition_eps

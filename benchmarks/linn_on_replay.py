@@ -1,0 +1,129 @@
+"""LINN trained on a finished run's real posterior features: which settings avoid the collapse?
+
+With the paper's settings (SGD lr 1e-2, no negatives, κ = 1) the learning runs' consistency sat
+at σ(1) = 0.731 at every horizon: LINN had collapsed to ``IMPLY ≡ T``. This script isolates
+System 2 from the rest of training: it loads a run's last checkpoint and replay buffer, filters
+replay slices through the frozen world model (posterior features, exactly what ``DMWMLoss``
+trains LINN on), then trains a fresh LINN per setting for the same number of steps and scores
+it on held-out slices with :func:`~torchrl_dmwm.evaluation.logic_discrimination` (AUC of the
+true last transition against a mismatched next state; 0.5 = collapsed) and the regulariser
+excess (mean ``r_i - σ(-κ)``, 0 = every law holds).
+
+    python benchmarks/linn_on_replay.py /tmp/runs/swingup_dreamer_s0 --steps 1000
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch  # noqa: E402
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
+
+from torchrl_dmwm import LINN, DMWMAgent  # noqa: E402
+from torchrl_dmwm.evaluation import (  # noqa: E402
+    filter_posterior,
+    logic_discrimination,
+    regulariser_satisfaction,
+)
+
+#: (name, optimiser, lr, negatives, kappa); the first row is the paper's setting.
+SETTINGS = (
+    ("paper: sgd 1e-2", "sgd", 1e-2, 0, 1.0),
+    ("sgd 1e-2, neg 4", "sgd", 1e-2, 4, 1.0),
+    ("adam 1e-3", "adam", 1e-3, 0, 1.0),
+    ("adam 1e-3, neg 4", "adam", 1e-3, 4, 1.0),
+    ("adam 1e-3, neg 4, κ 5", "adam", 1e-3, 4, 5.0),
+)
+
+
+def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
+    """``count`` replay slices of ``length`` steps as posterior features and actions."""
+    checkpoint = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
+    capacity = int(checkpoint["config"]["replay_size"])  # loads() needs the run's capacity
+    with tempfile.TemporaryDirectory() as scratch:  # the run's own replay files stay untouched
+        buffer = TensorDictReplayBuffer(
+            storage=LazyMemmapStorage(capacity, scratch_dir=scratch),
+            sampler=SliceSampler(slice_len=length, end_key=("next", "done"), strict_length=True),
+            batch_size=count * length,
+        )
+        buffer.loads(run_dir / "replay")
+        torch.manual_seed(seed)
+        batch = buffer.sample(count * length).reshape(count, length).clone()
+    batch.set("is_init", torch.zeros(count, length, 1, dtype=torch.bool))
+    features = filter_posterior(agent.world_model, batch).get(("next", "features"))
+    return agent, features, batch.get("action")[:, 1:]
+
+
+def train_linn(agent, features, actions, setting, steps: int, batch: int, seed: int) -> LINN:
+    """A fresh LINN of the run's size, trained with ``setting`` for ``steps`` steps."""
+    _, optimiser, lr, negatives, kappa = setting
+    torch.manual_seed(seed)
+    linn = agent.linn
+    fresh = LINN(
+        linn.feature_dim,
+        linn.action_dim,
+        logic_dim=linn.logic_dim,
+        depth=linn.depth,
+        cross=linn.cross_type,
+        negatives=negatives,
+        kappa=kappa,
+    )
+    cls = torch.optim.SGD if optimiser == "sgd" else torch.optim.Adam
+    optim = cls(fresh.parameters(), lr=lr, weight_decay=1e-5)
+    for _ in range(steps):
+        index = torch.randint(features.shape[0], (batch,))
+        loss = fresh.loss(features[index], actions[index])["loss_s2"]
+        optim.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(fresh.parameters(), 100.0)
+        optim.step()
+    return fresh
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path, help="a run directory of examples/dreamer_dmwm.py")
+    parser.add_argument("--steps", type=int, default=1000, help="LINN updates per setting")
+    parser.add_argument("--batch", type=int, default=16, help="slices per update")
+    parser.add_argument("--length", type=int, default=50, help="slice length")
+    parser.add_argument("--train-slices", type=int, default=512)
+    parser.add_argument("--test-slices", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    count = args.train_slices + args.test_slices
+    agent, features, actions = posterior_slices(args.run, count, args.length, args.seed)
+    train = features[: args.train_slices], actions[: args.train_slices]
+    test = features[args.train_slices :], actions[args.train_slices :]
+    print(f"run {args.run}: {count} slices of {args.length}, depth {agent.linn.depth}")
+    header = f"{'setting':<24} {'AUC':>6} {'C true':>7} {'C wrong':>8} {'sat.':>5} {'reg ex.':>8} {'s':>6}"
+    print(header)
+    print("-" * len(header))
+    rows = [("trained in the run", agent.linn, 0.0)]
+    for setting in SETTINGS:
+        start = time.perf_counter()
+        linn = train_linn(agent, *train, setting, args.steps, args.batch, args.seed)
+        rows.append((setting[0], linn, time.perf_counter() - start))
+    for name, linn, seconds in rows:
+        score = logic_discrimination(linn, *test, seed=args.seed)
+        floor = float(torch.sigmoid(torch.tensor(-float(linn.kappa))))
+        excess = regulariser_satisfaction(linn, *test)["mean"] - floor
+        print(
+            f"{name:<24} {score['auc']:6.3f} {score['true']:7.3f} {score['mismatched']:8.3f} "
+            f"{score['saturated']:5.2f} {excess:8.3f} {seconds:6.0f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
