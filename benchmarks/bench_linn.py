@@ -279,7 +279,9 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             fns["loop"] = loop_backward
         if args.bf16:
             fns["bf16"] = bf16_backward
-        t = interleaved_times(fns, args.loop_repeats if not args.no_loop else args.repeats, clock=clock)
+        t = interleaved_times(
+            fns, args.loop_repeats if not args.no_loop else args.repeats, clock=clock
+        )
         rows.append(_row("batched loss fwd+bwd", cross, med(t["batched"]), None, None, None, None))
         if not args.no_loop:
             diff = _check_same_maths(linn, features, actions)

@@ -107,7 +107,10 @@ def main() -> None:
     train = features[: args.train_slices], actions[: args.train_slices]
     test = features[args.train_slices :], actions[args.train_slices :]
     print(f"run {args.run}: {count} slices of {args.length}, depth {agent.linn.depth}")
-    header = f"{'setting':<24} {'AUC':>6} {'C true':>7} {'C wrong':>8} {'sat.':>5} {'reg ex.':>8} {'s':>6}"
+    header = (
+        f"{'setting':<24} {'AUC':>6} {'C true':>7} {'C wrong':>8} {'sat.':>5} "
+        f"{'reg ex.':>8} {'s':>6}"
+    )
     print(header)
     print("-" * len(header))
     rows = [("trained in the run", agent.linn, 0.0)]

@@ -47,10 +47,11 @@ from tensordict.nn import (
 )
 from torch import nn
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import DreamerEnv
+from torchrl.envs import DreamerEnv, TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import (
     MLP,
+    AdditiveGaussianModule,
     DreamerActor,
     IndependentNormal,
     ObsDecoder,
@@ -101,6 +102,44 @@ class DreamerV1:
     pixels: bool
     sizes: dict = field(default_factory=lambda: dict(PAPER_SIZES))
     grad_clip: float = 100.0
+    #: the plain modules (``encoder``, ``prior``, ``posterior``), for an acting policy
+    parts: dict = field(default_factory=dict)
+
+    def acting_policy(self, exploration_noise: float = 0.3) -> TensorDictSequential:
+        """The real-world policy of TorchRL's sota script (``_dreamer_make_actor_real``).
+
+        Encoder → posterior (from the carried belief) → actor → prior for the next belief, then
+        TorchRL's ``AdditiveGaussianModule`` exploration noise; the env needs a
+        ``TensorDictPrimer`` for ``state`` / ``belief`` (:meth:`primer`).
+        """
+        obs_key = "pixels" if self.pixels else "observation"
+        return TensorDictSequential(
+            SafeModule(self.parts["encoder"], in_keys=[obs_key], out_keys=["encoded_latents"]),
+            SafeModule(
+                self.parts["posterior"],
+                in_keys=["belief", "encoded_latents"],
+                out_keys=["_", "_", "state"],
+            ),
+            self.actor,
+            SafeModule(
+                self.parts["prior"],
+                in_keys=["state", "belief", "action"],
+                out_keys=["_", "_", "_", ("next", "belief")],
+            ),
+            AdditiveGaussianModule(
+                spec=self.actor[-1].spec["action"],
+                sigma_init=exploration_noise,
+                sigma_end=exploration_noise,
+            ),
+        )
+
+    def primer(self) -> TensorDictPrimer:
+        """Declares the recurrent ``state`` / ``belief`` of :meth:`acting_policy`."""
+        return TensorDictPrimer(
+            state=Unbounded((self.sizes["state_dim"],)),
+            belief=Unbounded((self.sizes["belief_dim"],)),
+            reset_key="_reset",
+        )
 
     def world_model_update(self, batch: TensorDict) -> TensorDict:
         """One world-model step: DreamerModelLoss forward, backward, clip, Adam step."""
@@ -111,6 +150,20 @@ class DreamerV1:
         nn.utils.clip_grad_norm_(self.world_model.parameters(), self.grad_clip)
         self.world_model_opt.step()
         return losses.detach()
+
+    def full_update(self, batch: TensorDict) -> None:
+        """One gradient step of every part, as TorchRL's sota loop.
+
+        World model first, then actor and value imagined from the batch's detached posteriors.
+        """
+        losses, data = self.model_loss(batch)
+        total = losses["loss_model_kl"] + losses["loss_model_reco"] + losses["loss_model_reward"]
+        self.world_model_opt.zero_grad(set_to_none=True)
+        total.sum().backward()
+        nn.utils.clip_grad_norm_(self.world_model.parameters(), self.grad_clip)
+        self.world_model_opt.step()
+        starts = data.get("next").select("state", "belief").reshape(-1).detach()
+        self.actor_value_update(starts)
 
     def actor_value_update(self, starts: TensorDict) -> tuple[TensorDict, TensorDict]:
         """One actor step (imagination + λ-returns) and one value step on its imagined data."""
@@ -321,6 +374,7 @@ def make_dreamer_v1(
             hidden_dim=hidden_dim,
             embedding_dim=embedding_dim,
         ),
+        parts=dict(encoder=encoder, prior=prior, posterior=posterior),
     )
 
 

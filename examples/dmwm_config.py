@@ -38,9 +38,12 @@ class LinnConfig:
     depth: int = 30  # reasoning depth alpha
     cross: str = "lowrank"  # AND/OR cross term: lowrank | bilinear | none
     kappa: float = 1.0  # Sim sharpness
-    negatives: int = 0  # mismatched next states per step (0: the paper)
-    optimizer: str = "sgd"  # sgd (the paper) | adam
-    lr: float | None = None  # None: 1e-2 for sgd, 1e-3 for adam
+    # Not the paper's (SGD 1e-2, no negatives): with those LINN collapses to IMPLY = T and
+    # tells true from mismatched next states at chance (benchmarks/linn_on_replay.py: AUC 0.48
+    # after 500 steps on a run's posterior features; Adam 1e-3 + 4 negatives: 0.94).
+    negatives: int = 4  # mismatched next states per step (paper: 0)
+    optimizer: str = "adam"  # adam | sgd (paper)
+    lr: float | None = None  # None: 1e-3 for adam, 1e-2 for sgd
     weight_decay: float = 1e-5  # the parameter part of Eq. 13
 
 

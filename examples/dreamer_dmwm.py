@@ -413,6 +413,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     start_time = time.time()
     previous_wall_time = counters.get("wall_time_s", 0.0)
     last_return, last_loss = float("nan"), float("nan")
+    iteration_start = time.time()
     for data in collector:
         counters["episodes"] += 1
         counters["env_steps"] += data.numel() * action_repeat
@@ -432,6 +433,12 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             update_time = time.time() - update_start
             metrics["train/update_time_s"] = update_time / cfg.collect_interval
             metrics["train/env_steps_per_s"] = counters["env_steps"] / (time.time() - start_time)
+            # one iteration of Algorithm 1: this episode's collection + its C updates
+            iteration_time = time.time() - iteration_start
+            metrics["train/iteration_time_s"] = iteration_time
+            metrics["train/iteration_env_steps_per_s"] = (
+                data.numel() * action_repeat / iteration_time
+            )
             last_loss = metrics["train/loss_model_reco"]
             log(metrics)
             collector.update_policy_weights_()
@@ -443,6 +450,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         if progress is not None:
             progress.update(data.numel() * action_repeat)
             progress.set_postfix(ret=f"{last_return:.1f}", reco=f"{last_loss:.3f}")
+        iteration_start = time.time()
         budget_spent = counters["env_steps"] >= cfg.total_env_steps
         if budget_spent or (cfg.max_updates is not None and counters["updates"] >= cfg.max_updates):
             break

@@ -357,9 +357,12 @@ class TestTraining:
         assert type(logic).__name__ == cls
         assert logic.param_groups[0]["lr"] == lr
         assert logic.param_groups[0]["weight_decay"] == 1e-5
-        assert DMWMOptimizers(loss, logic_optimizer=name, logic_lr=0.5).optimizers[
-            "logic"
-        ].param_groups[0]["lr"] == 0.5
+        assert (
+            DMWMOptimizers(loss, logic_optimizer=name, logic_lr=0.5)
+            .optimizers["logic"]
+            .param_groups[0]["lr"]
+            == 0.5
+        )
         before = [p.clone() for p in linn.parameters()]
         optim.step(loss(make_batch()))
         assert any(not torch.equal(a, b) for a, b in zip(before, linn.parameters(), strict=True))

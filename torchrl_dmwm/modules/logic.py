@@ -371,25 +371,33 @@ class LINN(nn.Module):
         return torch.cat([g.to(dtype) for g in picked])
 
     # ------------------------------------------------------------------ System 2 loss (Eq. 12-14)
-    def logic_loss(self, features: Tensor, actions: Tensor) -> dict[str, Tensor]:
+    def logic_loss(
+        self, features: Tensor, actions: Tensor, *, negatives: int | None = None
+    ) -> dict[str, Tensor]:
         """The logic loss alone (Eq. 12, with negatives if set), without the regularisers.
 
         One embedding and one chain fold give the loss and the consistency: this is the term
         the imagination feedback of Algorithm 1 backpropagates into System 1, at about the cost
         of :meth:`consistency`.
 
+        Args:
+            features: ``[..., T, F]`` (T >= 2).
+            actions: ``[..., T, A]`` or ``[..., T-1, A]``.
+            negatives: mismatched next states per step; ``None`` uses :attr:`negatives`, ``0``
+                gives Eq. 12 alone.
+
         Returns:
             Differentiable ``loss_logic``; detached ``consistency`` (mean ``C(φ^depth_t)``) and,
             with negatives, ``logic_negatives``.
         """
         v, _, c = self._embed_trajectory(features, actions)
-        fold = self._logic_fold(v, c)
+        fold = self._logic_fold(v, c, self.negatives if negatives is None else negatives)
         out = {"loss_logic": fold.loss_logic, "consistency": fold.consistency}
         if fold.negatives is not None:
             out["logic_negatives"] = fold.negatives
         return out
 
-    def _logic_fold(self, v: Tensor, c: Tensor) -> _LogicFold:
+    def _logic_fold(self, v: Tensor, c: Tensor, negatives: int) -> _LogicFold:
         """Eq. 12 over the chain of ``c`` with next states ``v[..., 1:, :]``."""
         steps, depth = c.shape[-2], self.depth
         blocks = self._blocks(c, depth)
@@ -406,18 +414,18 @@ class LINN(nn.Module):
         s_t = torch.sigmoid(self.kappa * cos_t)
         per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
         loss_logic = layout.weighted_mean(per_entry, weights)
-        negatives = None
-        if self.negatives > 0 and v_next[..., 0].numel() >= 2:
-            wrong = self._mismatched(v_next)  # [negatives, ..., T-1, d]
+        negative_term = None
+        if negatives > 0 and v_next[..., 0].numel() >= 2:
+            wrong = self._mismatched(v_next, negatives)  # [negatives, ..., T-1, d]
             cos_neg = self._cosines(self.or_op(not_x, wrong, index), self.true_vector)[..., 0]
             logsig = nn.functional.logsigmoid
             bce = -logsig(self.kappa * cos_t) - logsig(-self.kappa * cos_neg).mean(0)
-            negatives = layout.weighted_mean(bce, weights)
-            loss_logic = loss_logic + negatives
-            negatives = negatives.detach()
+            negative_term = layout.weighted_mean(bce, weights)
+            loss_logic = loss_logic + negative_term
+            negative_term = negative_term.detach()
         deepest = s_t if weights is None else s_t.index_select(-1, layout.deepest)
         return _LogicFold(
-            loss_logic, negatives, deepest.detach().mean(), per_entry, packed, layout, weights
+            loss_logic, negative_term, deepest.detach().mean(), per_entry, packed, layout, weights
         )
 
     def loss(self, features: Tensor, actions: Tensor) -> dict[str, Tensor]:
@@ -448,7 +456,7 @@ class LINN(nn.Module):
             and, with negatives, ``logic_negatives``.
         """
         v, m, c = self._embed_trajectory(features, actions)
-        fold = self._logic_fold(v, c)
+        fold = self._logic_fold(v, c, self.negatives)
         out: dict[str, Tensor] = {}
         if fold.negatives is not None:
             out["logic_negatives"] = fold.negatives
@@ -483,14 +491,14 @@ class LINN(nn.Module):
             units = unit_vectors(torch.stack(torch.broadcast_tensors(*targets))).to(x.dtype)
             return (x @ units.t()) / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
-    def _mismatched(self, v_next: Tensor) -> Tensor:
+    def _mismatched(self, v_next: Tensor, negatives: int) -> Tensor:
         """``negatives`` random derangements of the next states over all (batch, time) positions."""
         flat = v_next.reshape(-1, self.logic_dim)
         n = flat.shape[0]
         # p[i] -> p[i+1] is a single cycle, so no position keeps its own next state
-        perm = torch.argsort(torch.rand(self.negatives, n, device=flat.device), dim=1)
+        perm = torch.argsort(torch.rand(negatives, n, device=flat.device), dim=1)
         index = torch.empty_like(perm).scatter_(1, perm, perm.roll(-1, dims=1))
-        return flat[index].reshape(self.negatives, *v_next.shape)
+        return flat[index].reshape(negatives, *v_next.shape)
 
     # ------------------------------------------------------------------ interpretation (Fig. 3)
     @torch.no_grad()
@@ -568,7 +576,7 @@ class LINN(nn.Module):
 
 
 class _LogicFold(NamedTuple):
-    """What :meth:`LINN._logic_fold` computes, shared by :meth:`LINN.loss` and :meth:`LINN.logic_loss`."""
+    """What :meth:`LINN._logic_fold` computes, for :meth:`LINN.loss` and :meth:`LINN.logic_loss`."""
 
     loss_logic: Tensor
     negatives: Tensor | None

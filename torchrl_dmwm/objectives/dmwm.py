@@ -49,7 +49,8 @@ class DMWMLoss(LossModule):
       so only LINN learns from them (S1 → S2).
     - ``loss_feedback_posterior = −mean ln C(φ)`` on the posterior features with LINN frozen:
       the logical ELBO term (Eq. 16), gradient into System 1 only.
-    - ``loss_feedback_imagination``: the logic loss (Eq. 12, summed over depths) of
+    - ``loss_feedback_imagination``: the logic loss (Eq. 12, summed over depths, without
+      LINN's negatives) of
       ``imagination_horizon``-step prior rollouts from detached posterior starts under the given
       actor (actions detached, actor and LINN frozen): gradient into the transition model (prior
       MLPs + GRU) only (Algorithm 1). Absent when no actor is given.
@@ -378,7 +379,8 @@ class DMWMLoss(LossModule):
         features = torch.stack(features, -2)
         actions = torch.stack(actions, -2)
         with hold_out_net(self.linn):
-            logic = self.linn.logic_loss(features, actions)
+            # Eq. 12 alone: the negatives train LINN's discrimination, not System 1
+            logic = self.linn.logic_loss(features, actions, negatives=0)
         return {
             "loss_feedback_imagination": self.feedback_imagination_weight * logic["loss_logic"],
             "consistency_imagination": logic["consistency"],

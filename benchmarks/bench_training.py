@@ -1,0 +1,176 @@
+"""End-to-end training throughput: env steps per second of one iteration of Algorithm 1.
+
+One iteration = collect one episode with the exploration policy (1000 env steps of
+cartpole-swingup at action repeat 8), add it to the replay buffer, then ``C`` gradient steps of
+every part. Two loops, same sizes, one after the other in the same run (so run it on a quiet
+machine: unlike the update benchmarks, the loops are not interleaved):
+
+- **ours**: ``examples/dreamer_dmwm.py`` itself (a subprocess per algorithm), which logs the
+  time of every iteration (``train/iteration_env_steps_per_s``);
+- **TorchRL**: the same loop from TorchRL's own parts only, as its sota Dreamer script builds
+  it: ``DMControlEnv`` + ``FrameSkipTransform`` + ``ToTensorImage`` + ``Resize``, TorchRL's
+  ``Collector`` with the sota real-world policy (encoder → posterior → actor → prior, additive
+  Gaussian noise), ``LazyMemmapStorage`` + ``SliceSampler`` replay, and per gradient step
+  ``DreamerModelLoss`` + ``DreamerActorLoss`` + ``DreamerValueLoss`` with their Adam optimisers
+  (``benchmarks/torchrl_reference.py``).
+
+The script runs ``algo=dreamer`` (same work as TorchRL's loop plus LINN trained on the side) and
+``algo=dmwm_ac`` (plus both S2 → S1 feedback terms); fp32 unless ``--bf16``.
+
+    python benchmarks/bench_training.py --iterations 3 --collect-interval 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+from torchrl.collectors import Collector  # noqa: E402
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
+from torchrl.envs import (  # noqa: E402
+    Compose,
+    DMControlEnv,
+    FrameSkipTransform,
+    InitTracker,
+    Resize,
+    RewardSum,
+    ToTensorImage,
+    TransformedEnv,
+)
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from benchmarks.torchrl_reference import make_dreamer_v1  # noqa: E402
+
+ACTION_REPEAT = 8
+EPISODE = 1000 // ACTION_REPEAT  # agent steps per episode
+
+
+def torchrl_loop(args: argparse.Namespace, scratch: Path) -> list[float]:
+    """Seconds of each iteration (collection + updates) of the TorchRL-only loop."""
+    reference = make_dreamer_v1(pixels=not args.state, horizon=args.horizon)
+    base = DMControlEnv("cartpole", "swingup", from_pixels=not args.state, pixels_only=True)
+    transforms = [FrameSkipTransform(ACTION_REPEAT)]
+    if not args.state:
+        transforms += [ToTensorImage(), Resize(64, 64)]
+    env = TransformedEnv(base, Compose(*transforms, InitTracker(), RewardSum(), reference.primer()))
+    if args.state:
+        from torchrl.envs import CatTensors, DoubleToFloat
+
+        env.append_transform(DoubleToFloat())
+        env.append_transform(CatTensors(["position", "velocity"], "observation", sort=False))
+    collector = Collector(
+        env,
+        reference.acting_policy(),
+        frames_per_batch=EPISODE,
+        total_frames=EPISODE * (args.iterations + 1),
+        init_random_frames=EPISODE,
+        exploration_type=ExplorationType.RANDOM,
+    )
+    buffer = TensorDictReplayBuffer(
+        storage=LazyMemmapStorage(100_000, scratch_dir=scratch),
+        sampler=SliceSampler(
+            slice_len=args.batch_length, end_key=("next", "done"), strict_length=True
+        ),
+        batch_size=args.batch_size * args.batch_length,
+    )
+    times = []
+    start = time.perf_counter()
+    for index, data in enumerate(collector):
+        buffer.extend(data)
+        if index > 0:  # the first episode is the random seed episode
+            with set_exploration_type(ExplorationType.RANDOM):
+                for _ in range(args.collect_interval):
+                    batch = buffer.sample().reshape(args.batch_size, args.batch_length)
+                    reference.full_update(batch)
+            collector.update_policy_weights_()
+            times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+    collector.shutdown()
+    return times
+
+
+def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> list[float]:
+    """Seconds of each iteration of ``examples/dreamer_dmwm.py``, read from its csv log."""
+    overrides = [
+        f"algo={algo}",
+        f"obs={'state' if args.state else 'pixels'}",
+        f"hydra.run.dir={run_dir}",
+        "seed_episodes=1",
+        f"total_env_steps={1000 * (args.iterations + 1)}",
+        f"collect_interval={args.collect_interval}",
+        f"batch_size={args.batch_size}",
+        f"batch_length={args.batch_length}",
+        f"imagination_horizon={args.horizon}",
+        f"linn.depth={args.depth}",
+        "feedback.imagination_starts=null",
+        "eval_every=1000",
+        "checkpoint_every=1000",
+        "eval_episodes=1",
+        "consistency_horizons=[5]",
+        "logger=csv",
+        "progress=false",
+        f"bf16={str(args.bf16).lower()}",
+    ]
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
+    subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "dreamer_dmwm.py"), *overrides],
+        check=True,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    path = run_dir / "logs" / "scalars" / "train" / "iteration_time_s.csv"
+    with path.open() as f:
+        return [float(row[1]) for row in csv.reader(f)]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--iterations", type=int, default=3, help="timed iterations per loop")
+    parser.add_argument("--collect-interval", type=int, default=5, help="updates C per episode")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--batch-length", type=int, default=50)
+    parser.add_argument("--horizon", type=int, default=15, help="imagination horizon H")
+    parser.add_argument("--depth", type=int, default=10, help="LINN depth α")
+    parser.add_argument("--state", action="store_true", help="state observations, not pixels")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast in our script")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as scratch:
+        scratch = Path(scratch)
+        times = {
+            "TorchRL Dreamer-v1 loop": torchrl_loop(args, scratch / "torchrl"),
+            "dreamer_dmwm.py algo=dreamer": script_loop(args, "dreamer", scratch / "dreamer"),
+            "dreamer_dmwm.py algo=dmwm_ac": script_loop(args, "dmwm_ac", scratch / "dmwm_ac"),
+        }
+    obs = "state" if args.state else "pixels"
+    print(
+        f"cartpole-swingup {obs}, B {args.batch_size} L {args.batch_length} H {args.horizon} "
+        f"α {args.depth}, C {args.collect_interval} updates per 1000-step episode, "
+        f"{args.threads} threads{', ours bf16' if args.bf16 else ''}; median of "
+        f"{args.iterations} iterations"
+    )
+    print("| loop | s / iteration | env steps / s | vs TorchRL |")
+    print("|---|---|---|---|")
+    base = statistics.median(times["TorchRL Dreamer-v1 loop"])
+    for name, seconds in times.items():
+        median = statistics.median(seconds)
+        print(f"| {name} | {median:.1f} | {1000 / median:.1f} | {base / median:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
