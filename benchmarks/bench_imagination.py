@@ -35,7 +35,8 @@ TorchRL's per-step TensorDict overhead is not the bottleneck here: a 30-step rol
 tiny model at 3200 starts costs about 0.15 s in either env.
 
 Run: ``python benchmarks/bench_imagination.py`` (or ``python -m benchmarks.bench_imagination``);
-``run(args)`` returns the table rows. ``--threads 1`` gives steadier ratios on a loaded machine.
+``run(args)`` returns the table rows. ``--threads 1 --clock cpu`` gives steadier ratios on a
+loaded machine.
 """
 
 from __future__ import annotations
@@ -84,6 +85,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     group.add_argument("--depth", type=int, default=30, help="LINN depth (alpha)")
     group.add_argument("--repeats", type=int, default=5, help="timed repeats per variant")
     group.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    group.add_argument(
+        "--clock",
+        choices=("wall", "cpu"),
+        default="wall",
+        help="cpu: process CPU time, robust to other processes' load; use with --threads 1",
+    )
     group.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     group.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     return parser
@@ -141,14 +148,14 @@ def _autocast(dtype: str):
     return contextlib.nullcontext()
 
 
-def _update(setup: _Setup, starts, dtype: str) -> dict[str, float]:
-    """One actor + value update; returns the seconds of each phase."""
+def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[str, float]:
+    """One actor + value update; returns the seconds of each phase (by ``timer``)."""
     times = {}
-    clock = time.perf_counter()
+    clock = timer()
 
     def lap(name):
         nonlocal clock
-        now = time.perf_counter()
+        now = timer()
         times[name] = times.get(name, 0.0) + now - clock
         clock = now
 
@@ -195,13 +202,14 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
     }
     cases = [(v, d) for v in args.variants for d in args.dtypes]
     setups = {variant: builders[variant]() for variant in args.variants}
+    timer = time.process_time if args.clock == "cpu" else time.perf_counter
     for variant, dtype in cases:  # warm-up (allocator, lazy caches)
         _update(setups[variant], starts, dtype)
     samples = {case: [] for case in cases}
     for repeat in range(args.repeats):
         shift = repeat % len(cases)
         for case in cases[shift:] + cases[:shift]:
-            samples[case].append(_update(setups[case[0]], starts, case[1]))
+            samples[case].append(_update(setups[case[0]], starts, case[1], timer))
     medians = {
         case: {k: statistics.median(s[k] for s in runs) for k in (*PHASES, "total")}
         for case, runs in samples.items()
@@ -268,7 +276,7 @@ def main(argv: list[str] | None = None) -> None:
         f"torch {torch.__version__}, {args.threads or torch.get_num_threads()} threads "
         f"(OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}); {args.starts} starts, "
         f"H {args.horizon}, action dim {args.action_dim}, LINN depth {args.depth}; medians of "
-        f"{args.repeats} interleaved repeats (noisy: shared cores)"
+        f"{args.repeats} interleaved repeats, {args.clock} clock"
     )
     print(format_table(run(args)))
 

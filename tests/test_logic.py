@@ -244,6 +244,11 @@ def test_logic_loss_is_the_loss_without_regularisers(sum_depths, negatives):
     torch.testing.assert_close(logic["consistency"], linn.consistency(features, actions).mean())
     (grad,) = torch.autograd.grad(logic["loss_logic"], features)
     assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+    # negatives=0 overrides the module's setting: Eq. 12 alone, the sum of the depth terms
+    plain = linn.logic_loss(features, actions, negatives=0)
+    assert set(plain) == {"loss_logic", "consistency"}
+    depths = range(4) if sum_depths else [3]
+    torch.testing.assert_close(plain["loss_logic"], sum(full[f"logic_depth_{k}"] for k in depths))
 
 
 def test_implication_and_conjoin_give_consistency_and_global_chain():
@@ -258,9 +263,19 @@ def test_implication_and_conjoin_give_consistency_and_global_chain():
     a = linn.logic_and
     pairs = [a(phi[:, i], phi[:, i + 1]) for i in (0, 2, 4)]
     torch.testing.assert_close(chain, a(a(pairs[0], pairs[1]), pairs[2]))
+    unit = phi / phi.norm(dim=-1, keepdim=True)
+    pairs = [a(unit[:, i], unit[:, i + 1]) for i in (0, 2, 4)]
+    pairs = [p / p.norm(dim=-1, keepdim=True) for p in pairs]
+    first = a(pairs[0], pairs[1])
+    normalized = a(first / first.norm(dim=-1, keepdim=True), pairs[2])
+    torch.testing.assert_close(linn.conjoin(phi, normalize=True), normalized)
     torch.testing.assert_close(
-        linn.global_chain(features, actions), linn.sim(chain, linn.true_vector)
+        linn.global_chain(features, actions), linn.sim(normalized, linn.true_vector)
     )
+    # the cross term squares norms level by level: only the normalised fold stays finite
+    large = torch.randn(2, 64, D) * 1e3
+    assert not torch.isfinite(linn.conjoin(large)).all()
+    assert torch.isfinite(linn.conjoin(large, normalize=True)).all()
     with pytest.raises(ValueError, match="depth must be >= 0"):
         linn.implication(features, actions, depth=-1)
     with pytest.raises(ValueError, match="x must have last dim"):

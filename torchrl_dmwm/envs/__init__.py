@@ -1,9 +1,10 @@
-"""Environments: the env factory (DMC with in-env action repeat, gymnasium)."""
+"""Environments: the env factory (DMC with in-env action repeat, MyoSuite, gymnasium)."""
 
 from torchrl_dmwm.envs.dmc import ActionRepeat, DMCEnv
 from torchrl_dmwm.envs.factory import (
     DMC_ACTION_REPEAT,
     DMC_TASKS,
+    MYOSUITE_TASKS,
     default_action_repeat,
     make_env,
 )
@@ -11,6 +12,7 @@ from torchrl_dmwm.envs.factory import (
 __all__ = [
     "DMC_ACTION_REPEAT",
     "DMC_TASKS",
+    "MYOSUITE_TASKS",
     "ActionRepeat",
     "DMCEnv",
     "default_action_repeat",

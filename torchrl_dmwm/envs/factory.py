@@ -1,4 +1,4 @@
-"""``make_env``: the paper's DMC tasks and gymnasium envs with the project's transforms."""
+"""``make_env``: the paper's DMC and MyoSuite tasks and gymnasium envs, with standard transforms."""
 
 from __future__ import annotations
 
@@ -7,11 +7,12 @@ import math
 
 import numpy as np
 import torch
-from torchrl.data import Bounded
+from torchrl.data import Bounded, Composite
 from torchrl.envs import (
     CatTensors,
     DoubleToFloat,
     GymEnv,
+    GymWrapper,
     InitTracker,
     PermuteTransform,
     RewardSum,
@@ -27,6 +28,8 @@ __all__ = [
     "DMC_CAMERA",
     "DMC_EPISODE_ENV_STEPS",
     "DMC_TASKS",
+    "MYOSUITE_CAMERA",
+    "MYOSUITE_TASKS",
     "default_action_repeat",
     "make_env",
 ]
@@ -78,10 +81,28 @@ DMC_CAMERA: dict[str, int] = {"quadruped": 2}
 #: dm_control's default episode length in env (control) steps.
 DMC_EPISODE_ENV_STEPS = 1000
 
+#: The 4 MyoSuite tasks of the paper (39 muscle actuations, action repeat 1): name -> MyoSuite id.
+#: "Hard" is MyoSuite's ``Random`` variant (random targets / initial states), as in TD-MPC2's
+#: ``myo-*`` names; Pen Twirl without "Hard" is the ``Fixed`` variant.
+MYOSUITE_TASKS: dict[str, str] = {
+    "myo-key-turn-hard": "myoHandKeyTurnRandom-v0",
+    "myo-obj-hold-hard": "myoHandObjHoldRandom-v0",
+    "myo-pen-twirl": "myoHandPenTwirlFixed-v0",
+    "myo-reach-hard": "myoHandReachRandom-v0",
+}
+_MYOSUITE_ACTION_REPEAT = 1
+
+#: Render camera of MyoSuite pixel observations, used when the model has it (else the free camera).
+MYOSUITE_CAMERA = "hand_side_inter"
+
 _GYM_PREFIX = "gym:"
+_MYO_PREFIX = "myo:"
+_MYOSUITE_INSTALL = "pip install torchrl_dmwm[myosuite]"
 _FAMILIES = (
     f"DMC tasks of the paper, '<domain>-<task>': {', '.join(DMC_TASKS)}; "
-    f"gymnasium envs, '{_GYM_PREFIX}<id>' (e.g. '{_GYM_PREFIX}Pendulum-v1')"
+    f"MyoSuite tasks of the paper: {', '.join(MYOSUITE_TASKS)}, and any MyoSuite id as "
+    f"'{_MYO_PREFIX}<id>' (e.g. '{_MYO_PREFIX}myoHandPoseRandom-v0'; both need "
+    f"`{_MYOSUITE_INSTALL}`); gymnasium envs, '{_GYM_PREFIX}<id>' (e.g. '{_GYM_PREFIX}Pendulum-v1')"
 )
 
 
@@ -99,20 +120,30 @@ def _resolve_dmc(name: str) -> tuple[str, str]:
         key = key[4:]
     key = _DMC_ALIASES.get(key, key)
     if key not in DMC_TASKS:
-        raise _unknown(name, list(DMC_TASKS) + [f"{_GYM_PREFIX}<id>"], "env name")
+        candidates = [*DMC_TASKS, *MYOSUITE_TASKS, f"{_GYM_PREFIX}<id>", f"{_MYO_PREFIX}<id>"]
+        raise _unknown(name, candidates, "env name")
     return DMC_TASKS[key]
+
+
+def _myosuite_id(name: str) -> str | None:
+    """The MyoSuite id of ``name`` (``"myo:<id>"`` or a paper alias), ``None`` if not MyoSuite."""
+    if name.startswith(_MYO_PREFIX):
+        return name[len(_MYO_PREFIX) :]
+    return MYOSUITE_TASKS.get(name.strip().lower())
 
 
 def default_action_repeat(name: str) -> int:
     """The paper's action repeat for an env name (see :func:`make_env`)."""
     if name.startswith(_GYM_PREFIX):
         return _GYM_ACTION_REPEAT
+    if _myosuite_id(name) is not None:
+        return _MYOSUITE_ACTION_REPEAT
     domain, _ = _resolve_dmc(name)
     return DMC_ACTION_REPEAT.get(domain, _OTHER_DMC_ACTION_REPEAT)
 
 
-class _CheckedGymEnv(GymEnv):
-    """``GymEnv`` that rejects wrong action shapes and non-finite values, and clips to bounds."""
+class _CheckedActions:
+    """Mixin for gym envs: rejects wrong action shapes and non-finite values, clips to bounds."""
 
     def read_action(self, action):
         spec = self.action_spec
@@ -128,9 +159,115 @@ class _CheckedGymEnv(GymEnv):
         return super().read_action(action)
 
 
+class _CheckedGymEnv(_CheckedActions, GymEnv):
+    """``GymEnv`` that rejects wrong action shapes and non-finite values, and clips to bounds."""
+
+
+class _MyoSuiteEnv(_CheckedActions, GymWrapper):
+    """A MyoSuite gymnasium env, with state observations or one rendered frame per agent step.
+
+    With ``image_size`` set, the observation is ``"pixels"`` only (``uint8 [H, W, 3]``), rendered
+    by a ``mujoco.Renderer`` from ``camera`` after the ``frame_skip`` env steps of an agent step
+    (and after reset); otherwise it is MyoSuite's flat ``"observation"`` vector.
+    """
+
+    def __init__(self, env, *, image_size: int | None = None, camera: int | str = -1, **kwargs):
+        self._image_size = image_size
+        self._camera = camera
+        self._renderer = None
+        super().__init__(env=env, **kwargs)
+
+    def _build_env(self, env, **kwargs):
+        env = super()._build_env(env, **kwargs)
+        if self._image_size is not None:
+            import mujoco
+
+            # MuJoCo's offscreen buffer (model.vis.global_.offwidth/offheight) bounds the size.
+            self._renderer = mujoco.Renderer(
+                env.unwrapped.model, height=self._image_size, width=self._image_size
+            )
+        return env
+
+    def _make_specs(self, env, batch_size=None):
+        super()._make_specs(env, batch_size=batch_size)
+        if self._renderer is not None:
+            size = self._image_size
+            pixels = Bounded(
+                low=0,
+                high=255,
+                shape=(*self.batch_size, size, size, 3),
+                dtype=torch.uint8,
+                device=self.device,
+            )
+            self.observation_spec = Composite(pixels=pixels, shape=self.batch_size)
+
+    def read_obs(self, observations):
+        if self._renderer is None:
+            return super().read_obs(observations)
+        self._renderer.update_scene(self._env.unwrapped.data, camera=self._camera)
+        return {"pixels": torch.from_numpy(self._renderer.render().copy())}
+
+    def close(self, *, raise_if_closed: bool = True):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def _import_myosuite():
+    """Imports MyoSuite (which registers its envs in gymnasium); returns ``gymnasium``."""
+    try:
+        import myosuite  # noqa: F401
+    except ImportError as err:
+        raise ImportError(
+            f"MyoSuite tasks need the optional `myosuite` package, which could not be imported "
+            f"({err}). Install it with `{_MYOSUITE_INSTALL}`."
+        ) from err
+    import gymnasium
+
+    return gymnasium
+
+
+def _make_myo(myo_id, *, from_pixels, image_size, action_repeat, device, max_episode_steps, camera):
+    gymnasium = _import_myosuite()
+    myo_ids = [
+        k for k, spec in gymnasium.registry.items() if str(spec.entry_point).startswith("myosuite")
+    ]
+    if myo_id not in myo_ids:
+        raise _unknown(myo_id, myo_ids, "MyoSuite id")
+    kwargs = {}
+    if max_episode_steps is not None:
+        # gymnasium's TimeLimit counts env steps; StepCounter below counts agent steps.
+        kwargs["max_episode_steps"] = max_episode_steps * action_repeat
+    gym_env = gymnasium.make(myo_id, disable_env_checker=True, **kwargs)
+    if camera is None:
+        model = gym_env.unwrapped.model
+        cameras = [model.camera(i).name for i in range(model.ncam)]
+        camera = MYOSUITE_CAMERA if MYOSUITE_CAMERA in cameras else -1
+    with set_gym_backend("gymnasium"):
+        env = _MyoSuiteEnv(
+            gym_env,
+            image_size=image_size if from_pixels else None,
+            camera=camera,
+            frame_skip=action_repeat,
+            device=device,
+        )
+    obs = [PermuteTransform((-1, -3, -2), in_keys=["pixels"])] if from_pixels else []
+    transforms = [
+        DoubleToFloat(),
+        *obs,
+        StepCounter(max_steps=max_episode_steps),
+        RewardSum(),
+        InitTracker(),
+    ]
+    return env, transforms
+
+
 def _make_gym(gym_id, *, from_pixels, action_repeat, device, max_episode_steps):
     if from_pixels:
-        raise ValueError("from_pixels=True is supported for DMC tasks only, not for gym envs")
+        raise ValueError(
+            "from_pixels=True is supported for DMC and MyoSuite tasks only, not for gym envs"
+        )
     import gymnasium
 
     if gym_id not in gymnasium.registry:
@@ -194,7 +331,7 @@ def make_env(
     max_episode_steps: int | None = None,
     camera_id: int | None = None,
 ) -> TransformedEnv:
-    """Builds a TorchRL env for one of the paper's DMC tasks or a gymnasium id.
+    """Builds a TorchRL env for one of the paper's DMC or MyoSuite tasks or a gymnasium id.
 
     DMC envs repeat the action inside the env (physics stepped ``action_repeat`` times,
     rewards summed, stopping at the first ``timestep.last()``) and render one frame per agent
@@ -205,21 +342,34 @@ def make_env(
     them (so they act exactly like the clipped action); a wrong action shape or a NaN/inf
     value raises ``ValueError``.
 
+    MyoSuite envs (optional dependency, ``pip install torchrl_dmwm[myosuite]``) are MyoSuite's
+    gymnasium envs with the same transforms: state observations are MyoSuite's flat float32
+    ``"observation"`` vector; pixels are rendered by MuJoCo (``MUJOCO_GL``, e.g. ``egl``) from
+    ``MYOSUITE_CAMERA`` once per agent step. Episodes end at MyoSuite's own terminations (e.g.
+    a dropped pen) and time limits.
+
     Args:
         name: ``"<domain>-<task>"`` for a DMC task of the paper (e.g. ``"cartpole-swingup"``,
-            ``"cup-catch"`` for dm_control's ``ball_in_cup catch``; see ``DMC_TASKS``) or
+            ``"cup-catch"`` for dm_control's ``ball_in_cup catch``; see ``DMC_TASKS``), one of
+            the paper's MyoSuite tasks (``"myo-key-turn-hard"``, ``"myo-obj-hold-hard"``,
+            ``"myo-pen-twirl"``, ``"myo-reach-hard"``; see ``MYOSUITE_TASKS``),
+            ``"myo:<id>"`` for any MyoSuite id (e.g. ``"myo:myoHandPoseRandom-v0"``) or
             ``"gym:<id>"`` for a gymnasium env (e.g. ``"gym:Pendulum-v1"``).
-        from_pixels: pixel observations (DMC only).
+        from_pixels: pixel observations (DMC and MyoSuite only).
         image_size: rendered height and width in pixels.
         action_repeat: env steps per agent step; ``None`` takes the paper's value for the
-            domain (``DMC_ACTION_REPEAT``; other DMC domains 2, gym 1). For gym it uses
-            TorchRL's ``frame_skip``.
+            domain (``DMC_ACTION_REPEAT``; other DMC domains 2, MyoSuite and gym 1). For
+            MyoSuite and gym it uses TorchRL's ``frame_skip`` (rewards summed, stopping at the
+            first termination or truncation).
         seed: if given, seeds the env (same seed, same actions: same observations and rewards).
         device: device of the env's outputs.
         max_episode_steps: episode length in agent steps. ``None``: DMC's 1000 env steps,
-            i.e. ``ceil(1000 / action_repeat)`` agent steps, or gymnasium's own time limit.
-            When given for DMC, dm_control's time limit is lifted and ``StepCounter`` truncates.
-        camera_id: MuJoCo render camera; ``None`` takes ``DMC_CAMERA`` (quadruped 2, else 0).
+            i.e. ``ceil(1000 / action_repeat)`` agent steps, or gymnasium's (MyoSuite's) own
+            time limit. When given for DMC, dm_control's time limit is lifted and
+            ``StepCounter`` truncates.
+        camera_id: MuJoCo render camera; ``None`` takes ``DMC_CAMERA`` (quadruped 2, else 0)
+            for DMC and ``MYOSUITE_CAMERA`` for MyoSuite (the free camera, -1, for models
+            without it).
 
     Returns:
         A ``TransformedEnv``.
@@ -227,6 +377,7 @@ def make_env(
     Raises:
         ValueError: for an unknown name (the message lists the valid families and the closest
             matches), ``from_pixels`` with a gym env, or invalid sizes.
+        ImportError: for a MyoSuite task when ``myosuite`` cannot be imported.
     """
     if not isinstance(name, str):
         raise TypeError(f"name must be a str, got {type(name).__name__}")
@@ -242,6 +393,7 @@ def make_env(
         raise ValueError(f"image_size must be >= 1, got {image_size!r}")
     action_repeat = int(action_repeat)
 
+    myo_id = _myosuite_id(name)
     if name.startswith(_GYM_PREFIX):
         env, transforms = _make_gym(
             name[len(_GYM_PREFIX) :],
@@ -249,6 +401,16 @@ def make_env(
             action_repeat=action_repeat,
             device=device,
             max_episode_steps=max_episode_steps,
+        )
+    elif myo_id is not None:
+        env, transforms = _make_myo(
+            myo_id,
+            from_pixels=from_pixels,
+            image_size=image_size,
+            action_repeat=action_repeat,
+            device=device,
+            max_episode_steps=max_episode_steps,
+            camera=camera_id,
         )
     else:
         env, transforms = _make_dmc(

@@ -289,15 +289,25 @@ class LINN(nn.Module):
         v, _, c = self._embed_trajectory(features, actions)
         return self.logic_imply(self._deepest(self._blocks(c, depth)), v[..., 1:, :])
 
-    def conjoin(self, x: Tensor) -> Tensor:
+    def conjoin(self, x: Tensor, *, normalize: bool = False) -> Tensor:
         """``x_0 ∧ … ∧ x_{n-1}`` over dim ``-2`` as a balanced pairwise fold, ``[..., d]``.
 
         ``ceil(log2(n))`` batched AND calls; the last element of an odd-length level is carried
         up unchanged.
+
+        Args:
+            x: ``[..., n, d]`` logic vectors.
+            normalize: scale the operands of every level to unit norm. The cross term makes an
+                AND's norm grow with the product of its operands' norms, so an unnormalised fold
+                squares norms at every level and overflows for long sequences of vectors of norm
+                above a few; truth is read from directions (``Sim`` is a cosine), which this
+                keeps.
         """
         self._check_dim(x, self.logic_dim, "x")
         while x.shape[-2] > 1:
             length = x.shape[-2]
+            if normalize:
+                x = x / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
             pairs = self.logic_and(x[..., 0 : length - 1 : 2, :], x[..., 1:length:2, :])
             x = (
                 torch.cat([pairs, x[..., length - 1 :, :].to(pairs.dtype)], -2)
@@ -307,8 +317,12 @@ class LINN(nn.Module):
         return x[..., 0, :]
 
     def global_chain(self, features: Tensor, actions: Tensor) -> Tensor:
-        """Diagnostic of Eq. 11: ``Sim(φ_0 ∧ … ∧ φ_{T-2}, T)`` at the deepest depth, ``[...]``."""
-        return self.sim(self.conjoin(self.implication(features, actions)), self.true_vector)
+        """Diagnostic of Eq. 11: ``Sim(φ_0 ∧ … ∧ φ_{T-2}, T)`` at the deepest depth, ``[...]``.
+
+        The conjunction is :meth:`conjoin` with ``normalize=True`` (finite for any ``T``).
+        """
+        phi = self.implication(features, actions)
+        return self.sim(self.conjoin(phi, normalize=True), self.true_vector)
 
     # ------------------------------------------------------------------ regularisers (§3)
     def regularisers(self, vectors: Tensor) -> dict[str, Tensor]:

@@ -264,7 +264,10 @@ class DMWMLoss(LossModule):
             out.update(self._imagination_feedback(data))
         result = TensorDict(out, [])
         if self.check_finite:
-            bad = [k for k, v in result.items() if not torch.isfinite(v).all()]
+            # loss terms only: a diagnostic may be non-finite without harming the parameters
+            bad = [
+                k for k, v in result.items() if k.startswith("loss_") and not torch.isfinite(v).all()
+            ]
             if bad:
                 raise FloatingPointError(f"DMWMLoss: non-finite loss terms {bad}.")
         return result
@@ -352,7 +355,7 @@ class DMWMLoss(LossModule):
                 -self.feedback_posterior_weight * consistency.clamp_min(1e-6).log().mean()
             )
             with torch.no_grad():
-                chain = self.linn.conjoin(phi.detach())
+                chain = self.linn.conjoin(phi.detach(), normalize=True)
                 out["global_chain"] = self.linn.sim(chain, self.linn.true_vector).mean()
         out["consistency_posterior"] = consistency.detach().mean()
         return out
