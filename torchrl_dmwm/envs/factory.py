@@ -183,9 +183,16 @@ class _MyoSuiteEnv(_CheckedActions, GymWrapper):
             import mujoco
 
             # MuJoCo's offscreen buffer (model.vis.global_.offwidth/offheight) bounds the size.
-            self._renderer = mujoco.Renderer(
-                env.unwrapped.model, height=self._image_size, width=self._image_size
-            )
+            try:
+                self._renderer = mujoco.Renderer(
+                    env.unwrapped.model, height=self._image_size, width=self._image_size
+                )
+            except mujoco.FatalError as err:
+                raise RuntimeError(
+                    f"MuJoCo could not create an OpenGL context to render MyoSuite pixels "
+                    f"({err}). For headless rendering set MUJOCO_GL=egl (or osmesa) before "
+                    f"importing torchrl.envs or torchrl_dmwm."
+                ) from err
         return env
 
     def _make_specs(self, env, batch_size=None):
@@ -378,6 +385,7 @@ def make_env(
         ValueError: for an unknown name (the message lists the valid families and the closest
             matches), ``from_pixels`` with a gym env, or invalid sizes.
         ImportError: for a MyoSuite task when ``myosuite`` cannot be imported.
+        RuntimeError: for MyoSuite pixels when MuJoCo has no OpenGL context (``MUJOCO_GL``).
     """
     if not isinstance(name, str):
         raise TypeError(f"name must be a str, got {type(name).__name__}")
