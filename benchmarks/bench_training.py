@@ -115,7 +115,6 @@ def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> list[floa
         f"batch_length={args.batch_length}",
         f"imagination_horizon={args.horizon}",
         f"linn.depth={args.depth}",
-        "feedback.imagination_starts=null",
         "eval_every=1000",
         "checkpoint_every=1000",
         "eval_episodes=1",

@@ -35,14 +35,28 @@ from torchrl_dmwm.evaluation import (  # noqa: E402
     regulariser_satisfaction,
 )
 
-#: (name, optimiser, lr, negatives, kappa); the first row is the paper's setting.
-SETTINGS = (
-    ("paper: sgd 1e-2", "sgd", 1e-2, 0, 1.0),
-    ("sgd 1e-2, neg 4", "sgd", 1e-2, 4, 1.0),
-    ("adam 1e-3", "adam", 1e-3, 0, 1.0),
-    ("adam 1e-3, neg 4", "adam", 1e-3, 4, 1.0),
-    ("adam 1e-3, neg 4, κ 5", "adam", 1e-3, 4, 5.0),
-)
+_PAPER = dict(optimizer="sgd", lr=1e-2, negatives=0, kappa=1.0, embed_hidden=200)
+#: name -> LINN training setting; the first one is the paper's.
+SETTINGS = {
+    "paper: sgd 1e-2": _PAPER,
+    "sgd 1e-2, neg 4": {**_PAPER, "negatives": 4},
+    "adam 1e-3": {**_PAPER, "optimizer": "adam", "lr": 1e-3},
+    "adam 1e-3, neg 4": {**_PAPER, "optimizer": "adam", "lr": 1e-3, "negatives": 4},
+    "adam 1e-3, neg 4, κ 5": {
+        **_PAPER,
+        "optimizer": "adam",
+        "lr": 1e-3,
+        "negatives": 4,
+        "kappa": 5.0,
+    },
+    "adam 1e-3, neg 4, emb 64": {
+        **_PAPER,
+        "optimizer": "adam",
+        "lr": 1e-3,
+        "negatives": 4,
+        "embed_hidden": 64,
+    },
+}
 
 
 def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
@@ -64,9 +78,8 @@ def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
     return agent, features, batch.get("action")[:, 1:]
 
 
-def train_linn(agent, features, actions, setting, steps: int, batch: int, seed: int) -> LINN:
+def train_linn(agent, features, actions, setting: dict, steps: int, batch: int, seed: int) -> LINN:
     """A fresh LINN of the run's size, trained with ``setting`` for ``steps`` steps."""
-    _, optimiser, lr, negatives, kappa = setting
     torch.manual_seed(seed)
     linn = agent.linn
     fresh = LINN(
@@ -75,11 +88,12 @@ def train_linn(agent, features, actions, setting, steps: int, batch: int, seed: 
         logic_dim=linn.logic_dim,
         depth=linn.depth,
         cross=linn.cross_type,
-        negatives=negatives,
-        kappa=kappa,
+        negatives=setting["negatives"],
+        kappa=setting["kappa"],
+        embed_hidden=setting["embed_hidden"],
     )
-    cls = torch.optim.SGD if optimiser == "sgd" else torch.optim.Adam
-    optim = cls(fresh.parameters(), lr=lr, weight_decay=1e-5)
+    cls = torch.optim.SGD if setting["optimizer"] == "sgd" else torch.optim.Adam
+    optim = cls(fresh.parameters(), lr=setting["lr"], weight_decay=1e-5)
     for _ in range(steps):
         index = torch.randint(features.shape[0], (batch,))
         loss = fresh.loss(features[index], actions[index])["loss_s2"]
@@ -100,6 +114,9 @@ def main() -> None:
     parser.add_argument("--test-slices", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS), metavar="NAME"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     count = args.train_slices + args.test_slices
@@ -114,10 +131,10 @@ def main() -> None:
     print(header)
     print("-" * len(header))
     rows = [("trained in the run", agent.linn, 0.0)]
-    for setting in SETTINGS:
+    for name in args.settings:
         start = time.perf_counter()
-        linn = train_linn(agent, *train, setting, args.steps, args.batch, args.seed)
-        rows.append((setting[0], linn, time.perf_counter() - start))
+        linn = train_linn(agent, *train, SETTINGS[name], args.steps, args.batch, args.seed)
+        rows.append((name, linn, time.perf_counter() - start))
     for name, linn, seconds in rows:
         score = logic_discrimination(linn, *test, seed=args.seed)
         floor = float(torch.sigmoid(torch.tensor(-float(linn.kappa))))
