@@ -57,6 +57,17 @@ class FeedbackConfig:
 
 
 @dataclass
+class PlannerConfig:
+    """Grad-MPC of ``algo=dmwm_gd`` (Appendix B.2, Table 3: J 1000, I 40)."""
+
+    horizon: int = 12  # imagined steps per candidate
+    candidates: int = 1000  # J
+    iterations: int = 40  # I gradient-ascent steps (step sizes 0.1 / 0.01 / 0.005 / 1e-4)
+    init_std: float = 0.3  # candidates around the warm-start plan
+    value_bootstrap: bool = True  # add gamma^H v(s_H) of the learned value
+
+
+@dataclass
 class ActorCriticConfig:
     """Dreamer-v1 actor-critic in imagination (Appendix B.1)."""
 
@@ -74,7 +85,7 @@ class ActorCriticConfig:
 class TrainConfig:
     """Everything one run of Algorithm 1 needs."""
 
-    algo: str = "dmwm_ac"  # dmwm_ac | dreamer (same pipeline, S2 -> S1 feedback off)
+    algo: str = "dmwm_ac"  # dmwm_ac | dreamer (S2 -> S1 feedback off) | dmwm_gd (Grad-MPC acting)
     env: str = "cartpole-swingup"  # a DMC task of the paper or gym:<id>
     obs: str = "pixels"  # state | pixels
     seed: int = 0
@@ -107,6 +118,7 @@ class TrainConfig:
     linn: LinnConfig = field(default_factory=LinnConfig)
     feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
     actor_critic: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
 
 
 def register_configs() -> None:

@@ -2,6 +2,7 @@
 
     python examples/dreamer_dmwm.py                        # cpu preset: state cartpole-swingup
     python examples/dreamer_dmwm.py algo=dreamer           # the baseline: S2 -> S1 feedback off
+    python examples/dreamer_dmwm.py algo=dmwm_gd           # DMWM-GD: acts by gradient-based MPC
     python examples/dreamer_dmwm.py preset=paper env=walker-walk
     python examples/dreamer_dmwm.py resume=runs/cartpole-swingup/dmwm_ac/seed0_...
 
@@ -11,6 +12,11 @@ with its own optimiser; collect one episode with the exploration policy; evaluat
 episodes }. Everything reusable comes from ``torchrl_dmwm`` and TorchRL; the run directory holds
 ``config.yaml``, ``logs/`` (TorchRL logger), ``checkpoints/last.pt``, ``replay/`` (memory-mapped
 replay buffer), ``summary.json`` and ``eval_return.png``.
+
+``algo=dmwm_gd`` (Algorithm 2) trains exactly as DMWM-AC but acts, in the real env and in
+evaluation, with :class:`~torchrl_dmwm.GradMPCPlanner` over the world model (``planner.*``),
+its imagined return bootstrapped with the learned value; the actor is still trained, because
+the imagination feedback of Algorithm 1 imagines with it.
 """
 
 from __future__ import annotations
@@ -40,13 +46,21 @@ from torchrl.record.loggers import get_logger  # noqa: E402
 sys.path.insert(0, str(Path(__file__).parent))
 from dmwm_config import register_configs  # noqa: E402
 
-from torchrl_dmwm import DMWMAgent, DMWMLoss, DMWMOptimizers, make_env, make_policy  # noqa: E402
+from torchrl_dmwm import (  # noqa: E402
+    DMWMAgent,
+    DMWMLoss,
+    DMWMOptimizers,
+    GradMPCPlanner,
+    make_env,
+    make_policy,
+)
 from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
 from torchrl_dmwm.evaluation import consistency_by_horizon  # noqa: E402
 
 register_configs()
 
 CHECKPOINT = "checkpoints/last.pt"
+ALGOS = ("dmwm_ac", "dreamer", "dmwm_gd")
 REPLAY_KEYS = ["action", "is_init", ("collector", "traj_ids")]
 NEXT_KEYS = ["reward", "done", "terminated", "truncated"]
 
@@ -260,8 +274,8 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
 
 def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     """Algorithm 1: seed episodes, then gradient steps, collection and evaluation."""
-    if cfg.algo not in ("dmwm_ac", "dreamer"):
-        raise ValueError(f"algo must be dmwm_ac or dreamer, got {cfg.algo!r}.")
+    if cfg.algo not in ALGOS:
+        raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {cfg.algo!r}.")
     if cfg.obs not in ("state", "pixels"):
         raise ValueError(f"obs must be state or pixels, got {cfg.obs!r}.")
     OmegaConf.save(cfg, run_dir / "config.yaml")
@@ -271,9 +285,20 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     train_env = build_env(cfg, cfg.seed)
     eval_env = build_env(cfg, cfg.seed + 1_000)  # the report evaluates on seed + 10_000
     agent = build_agent(cfg, train_env)
+    acting = agent.actor
+    if cfg.algo == "dmwm_gd":  # Algorithm 2: plan in the world model instead of sampling the actor
+        acting = GradMPCPlanner(
+            DMWMImaginationEnv(agent.world_model),
+            planning_horizon=cfg.planner.horizon,
+            num_candidates=cfg.planner.candidates,
+            optim_steps=cfg.planner.iterations,
+            init_std=cfg.planner.init_std,
+            gamma=cfg.actor_critic.gamma,
+            value=agent.value.module if cfg.planner.value_bootstrap else None,
+        )
     policy = make_policy(
         agent.world_model,
-        agent.actor,
+        acting,
         train_env.action_spec,
         exploration_noise=cfg.exploration_noise,
     )
@@ -283,7 +308,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     frames_per_episode = episode_length(train_env)
 
     # Losses: System 1 + System 2 + feedback (DMWMLoss), actor and value in imagination (TorchRL).
-    dmwm = cfg.algo == "dmwm_ac"
+    dmwm = cfg.algo != "dreamer"
     model_loss = DMWMLoss(
         agent.world_model,
         agent.linn,

@@ -88,6 +88,31 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     assert len(resumed["eval_history"]) >= len(summary["eval_history"])
 
 
+def test_dmwm_gd_smoke_run(tmp_path):
+    run_dir = tmp_path / "run"
+    planner = ["planner.horizon=3", "planner.candidates=8", "planner.iterations=2"]
+    run(["algo=dmwm_gd", f"hydra.run.dir={run_dir}", *TINY, *planner], tmp_path)
+    summary, ckpt = check_run_dir(run_dir, "dmwm_gd")
+    assert ckpt["config"]["planner"]["candidates"] == 8
+    scalars = run_dir / "logs" / "scalars" / "train"
+    # trained as DMWM-AC: the feedback is on and the actor (used by that feedback) learns
+    for name in ("loss_feedback_posterior", "grad_norm_actor"):
+        values = [float(line.split(",")[-1]) for line in (scalars / f"{name}.csv").open()]
+        assert values and all(v > 0 for v in values), name
+
+
+def test_unknown_algo_is_refused(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), "algo=ppo", f"hydra.run.dir={tmp_path / 'run'}", *TINY],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert out.returncode != 0
+    assert "algo must be one of dmwm_ac, dreamer, dmwm_gd, got 'ppo'" in out.stderr
+
+
 @pytest.mark.pixels
 def test_pixel_smoke_run(tmp_path):
     run_dir = tmp_path / "run"

@@ -265,9 +265,8 @@ class DMWMLoss(LossModule):
         result = TensorDict(out, [])
         if self.check_finite:
             # loss terms only: a diagnostic may be non-finite without harming the parameters
-            bad = [
-                k for k, v in result.items() if k.startswith("loss_") and not torch.isfinite(v).all()
-            ]
+            losses = {k: v for k, v in result.items() if k.startswith("loss_")}
+            bad = [k for k, v in losses.items() if not torch.isfinite(v).all()]
             if bad:
                 raise FloatingPointError(f"DMWMLoss: non-finite loss terms {bad}.")
         return result
