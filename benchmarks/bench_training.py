@@ -8,7 +8,9 @@ machine: unlike the update benchmarks, the loops are not interleaved):
 - **ours**: ``examples/dreamer_dmwm.py`` itself (a subprocess per algorithm), which logs the
   time of every iteration (``train/iteration_env_steps_per_s``);
 - **TorchRL**: the same loop from TorchRL's own parts only, as its sota Dreamer script builds
-  it: ``DMControlEnv`` + ``FrameSkipTransform`` + ``ToTensorImage`` + ``Resize``, TorchRL's
+  it: ``DMControlEnv`` + ``FrameSkipTransform`` + ``ToTensorImage`` + a resize to 64x64
+  (``F.interpolate``, bilinear with antialiasing, standing in for TorchRL's ``Resize``, which
+  needs torchvision), TorchRL's
   ``Collector`` with the sota real-world policy (encoder → posterior → actor → prior, additive
   Gaussian noise), ``LazyMemmapStorage`` + ``SliceSampler`` replay, and per gradient step
   ``DreamerModelLoss`` + ``DreamerActorLoss`` + ``DreamerValueLoss`` with their Adam optimisers
@@ -39,13 +41,18 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
-from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
+from torchrl.data import (  # noqa: E402
+    LazyMemmapStorage,
+    SliceSampler,
+    TensorDictReplayBuffer,
+    Unbounded,
+)
 from torchrl.envs import (  # noqa: E402
     Compose,
     DMControlEnv,
     FrameSkipTransform,
     InitTracker,
-    Resize,
+    ObservationTransform,
     RewardSum,
     ToTensorImage,
     TransformedEnv,
@@ -58,13 +65,36 @@ ACTION_REPEAT = 8
 EPISODE = 1000 // ACTION_REPEAT  # agent steps per episode
 
 
+class ResizeFloat(ObservationTransform):
+    """``[3, H, W]`` float pixels to ``[3, size, size]`` (what TorchRL's ``Resize`` does)."""
+
+    def __init__(self, size: int = 64):
+        super().__init__(in_keys=["pixels"], out_keys=["pixels"])
+        self.size = size
+
+    def _apply_transform(self, pixels: torch.Tensor) -> torch.Tensor:
+        out = torch.nn.functional.interpolate(
+            pixels.unsqueeze(0), size=(self.size, self.size), mode="bilinear", antialias=True
+        )
+        return out.squeeze(0)
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec["pixels"] = Unbounded(
+            shape=(3, self.size, self.size), device=observation_spec.device
+        )
+        return observation_spec
+
+
 def torchrl_loop(args: argparse.Namespace, scratch: Path) -> list[float]:
     """Seconds of each iteration (collection + updates) of the TorchRL-only loop."""
     reference = make_dreamer_v1(pixels=not args.state, horizon=args.horizon)
     base = DMControlEnv("cartpole", "swingup", from_pixels=not args.state, pixels_only=True)
     transforms = [FrameSkipTransform(ACTION_REPEAT)]
     if not args.state:
-        transforms += [ToTensorImage(), Resize(64, 64)]
+        transforms += [ToTensorImage(), ResizeFloat(64)]
     env = TransformedEnv(base, Compose(*transforms, InitTracker(), RewardSum(), reference.primer()))
     if args.state:
         from torchrl.envs import CatTensors, DoubleToFloat
