@@ -141,27 +141,25 @@ class DreamerV1:
             reset_key="_reset",
         )
 
-    def world_model_update(self, batch: TensorDict) -> TensorDict:
-        """One world-model step: DreamerModelLoss forward, backward, clip, Adam step."""
-        losses, _ = self.model_loss(batch)
-        total = losses["loss_model_kl"] + losses["loss_model_reco"] + losses["loss_model_reward"]
-        self.world_model_opt.zero_grad(set_to_none=True)
-        total.sum().backward()
-        nn.utils.clip_grad_norm_(self.world_model.parameters(), self.grad_clip)
-        self.world_model_opt.step()
-        return losses.detach()
-
-    def full_update(self, batch: TensorDict) -> None:
-        """One gradient step of every part, as TorchRL's sota loop.
-
-        World model first, then actor and value imagined from the batch's detached posteriors.
-        """
+    def _world_model_step(self, batch: TensorDict) -> tuple[TensorDict, TensorDict]:
         losses, data = self.model_loss(batch)
         total = losses["loss_model_kl"] + losses["loss_model_reco"] + losses["loss_model_reward"]
         self.world_model_opt.zero_grad(set_to_none=True)
         total.sum().backward()
         nn.utils.clip_grad_norm_(self.world_model.parameters(), self.grad_clip)
         self.world_model_opt.step()
+        return losses.detach(), data
+
+    def world_model_update(self, batch: TensorDict) -> TensorDict:
+        """One world-model step: DreamerModelLoss forward, backward, clip, Adam step."""
+        return self._world_model_step(batch)[0]
+
+    def full_update(self, batch: TensorDict) -> None:
+        """One gradient step of every part, as TorchRL's sota loop.
+
+        World model first, then actor and value imagined from the batch's detached posteriors.
+        """
+        _, data = self._world_model_step(batch)
         starts = data.get("next").select("state", "belief").reshape(-1).detach()
         self.actor_value_update(starts)
 

@@ -260,14 +260,18 @@ def _make_myo(myo_id, *, from_pixels, image_size, action_repeat, device, max_epi
             device=device,
         )
     obs = [PermuteTransform((-1, -3, -2), in_keys=["pixels"])] if from_pixels else []
-    transforms = [
+    return env, _standard_transforms(obs, max_episode_steps)
+
+
+def _standard_transforms(observation: list, max_episode_steps: int | None) -> list:
+    """float32 values, the task's observation transforms, then step count, return, is_init."""
+    return [
         DoubleToFloat(),
-        *obs,
+        *observation,
         StepCounter(max_steps=max_episode_steps),
         RewardSum(),
         InitTracker(),
     ]
-    return env, transforms
 
 
 def _make_gym(gym_id, *, from_pixels, action_repeat, device, max_episode_steps):
@@ -285,13 +289,7 @@ def _make_gym(gym_id, *, from_pixels, action_repeat, device, max_episode_steps):
         kwargs["max_episode_steps"] = max_episode_steps * action_repeat
     with set_gym_backend("gymnasium"):
         env = _CheckedGymEnv(gym_id, frame_skip=action_repeat, device=device, **kwargs)
-    transforms = [
-        DoubleToFloat(),
-        StepCounter(max_steps=max_episode_steps),
-        RewardSum(),
-        InitTracker(),
-    ]
-    return env, transforms
+    return env, _standard_transforms([], max_episode_steps)
 
 
 def _make_dmc(name, *, from_pixels, image_size, action_repeat, device, max_episode_steps, camera):
@@ -317,13 +315,7 @@ def _make_dmc(name, *, from_pixels, image_size, action_repeat, device, max_episo
     else:
         keys = list(env.observation_spec.keys())
         obs = [CatTensors(in_keys=keys, out_key="observation", del_keys=True, sort=False)]
-    transforms = [
-        DoubleToFloat(),
-        *obs,
-        StepCounter(max_steps=max_episode_steps),
-        RewardSum(),
-        InitTracker(),
-    ]
+    transforms = _standard_transforms(obs, max_episode_steps)
     return env, transforms
 
 
