@@ -10,6 +10,7 @@ convolutions; its loss values are compared with the fp32 ones on the same batch 
 
     python benchmarks/bench_world_model.py               # 16x50 and 50x64, state and pixels
     python benchmarks/bench_world_model.py --quick       # 16x50 only
+    python benchmarks/bench_world_model.py --obs state --threads 1 --repeats 6
 
 The three variants are timed round by round (TorchRL, fp32, bf16, then again), medians over
 ``--repeats`` rounds (5x that for state, 2x for 16x50 pixels), so all see the same load.
@@ -43,6 +44,7 @@ MODEL_TERMS = ("loss_model_dyn", "loss_model_rep", "loss_model_reco", "loss_mode
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--quick", action="store_true", help="16x50 only")
+    parser.add_argument("--obs", choices=("both", "state", "pixels"), default="both")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     return parser
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
     torch.set_num_threads(args.threads)
     sizes = [(16, 50)] if args.quick else [(16, 50), (50, 64)]
     rows = []
-    for pixels in (False, True):
+    for pixels in {"both": (False, True), "state": (False,), "pixels": (True,)}[args.obs]:
         reference = make_dreamer_v1(pixels=pixels)
         step, loss = our_update(pixels)
         for batch_size, steps in sizes:
