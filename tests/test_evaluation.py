@@ -324,6 +324,7 @@ class TestRuns:
         assert len(result["consistency_by_horizon"]["5"]["per_episode"]) == 2
         assert len(result["open_loop"]["obs_mse"]) == STEPS - 5  # clipped to the episodes
         assert result["params"]["seed"] == 10_000 and result["algo"] == "dmwm_ac"
+        assert 0.0 <= result["logic_discrimination"]["auc"] <= 1.0
         mtime = (run / EVALUATION_FILE).stat().st_mtime_ns
         cached = evaluate_run(run, **kwargs)
         assert (run / EVALUATION_FILE).stat().st_mtime_ns == mtime
@@ -354,6 +355,7 @@ class TestRuns:
         for run in runs:
             assert str(run) in text
         assert "dmwm_ac" in text and "dreamer" in text and "H=2" in text and "H=5" in text
+        assert "discrimination AUC" in text
         for name in (
             "returns_env_steps",
             "returns_episodes",

@@ -465,21 +465,31 @@ def build_report(
         regs = [e["regularisers"] for e in evals]
         names = [f"r{i}" for i in range(1, 15)] + ["mean"]
         chain = [e["global_chain"]["mean"] for e in evals]
+        aucs = [e["logic_discrimination"]["auc"] for e in evals if "logic_discrimination" in e]
         rows.append(
             [
                 _panel(fields),
                 _label(fields, varying),
                 *[f"{_mean_std([r[n] for r in regs])[0]:.3f}" for n in names],
                 f"{_mean_std(chain)[0]:.3f}",
+                f"{_mean_std(aucs)[0]:.3f}" if aucs else "-",
             ]
         )
     if rows:
-        header = ["Env", "Algo", *[f"r{i}" for i in range(1, 15)], "mean", "global chain"]
+        header = [
+            "Env",
+            "Algo",
+            *[f"r{i}" for i in range(1, 15)],
+            "mean",
+            "global chain",
+            "discrimination AUC",
+        ]
         md += _markdown_table(header, rows)
         md += [
             "",
-            "Regulariser values (lower is better; floor sigmoid(-κ) = 0.269 for κ = 1) and the "
-            "Eq. 11 global-chain diagnostic Sim(∧_t φ_t, T), mean over seeds.",
+            "Regulariser values (lower is better; floor sigmoid(-κ) = 0.269 for κ = 1), the "
+            "Eq. 11 global-chain diagnostic Sim(∧_t φ_t, T), and the AUC of true against "
+            "mismatched next states (0.5: LINN has collapsed to IMPLY ≡ T), mean over seeds.",
         ]
     else:
         md.append("_No evaluation data._")
