@@ -390,9 +390,9 @@ class LINN(nn.Module):
     ) -> dict[str, Tensor]:
         """The logic loss alone (Eq. 12, with negatives if set), without the regularisers.
 
-        One embedding and one chain fold give the loss and the consistency: this is the term
-        the imagination feedback of Algorithm 1 backpropagates into System 1, at about the cost
-        of :meth:`consistency`.
+        One embedding and one chain fold give the loss and the consistency, without the
+        regularisers' operator calls: this is the term the imagination feedback of Algorithm 1
+        backpropagates into System 1.
 
         Args:
             features: ``[..., T, F]`` (T >= 2).
