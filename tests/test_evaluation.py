@@ -248,10 +248,15 @@ class TestMetrics:
         assert exact["saturated"] == 0.0
         collapsed = logic_discrimination(StepScorer(HIGH), features, actions)
         assert collapsed["auc"] == 0.5 and collapsed["saturated"] == 1.0
+        # every 3-step window of 2 trajectories: 2 x 4 samples, all told apart
+        windows = logic_discrimination(StepScorer(), features[:2], actions[:2], window=3)
+        assert windows["auc"] == 1.0 and windows["true"] == 0.5
+        with pytest.raises(ValueError, match="window must be in"):
+            logic_discrimination(StepScorer(), features, actions, window=7)
         agent, episodes = trained
         real = logic_discrimination(agent.linn, *posterior_transitions(agent.world_model, episodes))
         assert 0.0 <= real["auc"] <= 1.0 and LOW <= real["true"] <= HIGH
-        with pytest.raises(ValueError, match="N >= 2"):
+        with pytest.raises(ValueError, match="N >= 2 trajectories"):
             logic_discrimination(agent.linn, features[:1], actions[:1])
 
     @pytest.mark.parametrize("source", ["imagination", "posterior"])

@@ -517,7 +517,12 @@ def auc(positives: Tensor, negatives: Tensor) -> float:
 
 @torch.no_grad()
 def logic_discrimination(
-    linn: LINN, features: Tensor, actions: Tensor, *, seed: int = 0
+    linn: LINN,
+    features: Tensor,
+    actions: Tensor,
+    *,
+    window: int | None = None,
+    seed: int = 0,
 ) -> dict[str, float]:
     """Does LINN score a true last transition above one with a mismatched next state?
 
@@ -528,17 +533,29 @@ def logic_discrimination(
 
     Args:
         linn: the :class:`LINN`.
-        features: ``[N, T, F]`` with ``N >= 2``.
+        features: ``[N, T, F]``.
         actions: ``[N, T - 1, A]`` or ``[N, T, A]``.
+        window: if set, every run of ``window`` consecutive steps of every trajectory is scored
+            (on its last transition) instead of the trajectories' last steps only: more samples
+            from a few long episodes. ``linn.depth + 2`` gives every scored step a full chain.
         seed: seeds the derangement.
 
     Returns:
         ``{"auc", "true", "mismatched", "saturated"}``: the AUC, both mean consistencies, and the
         fraction of true scores within 1e-3 of the ceiling ``sigmoid(kappa)``.
     """
-    if features.ndim != 3 or features.shape[0] < 2:
+    if features.ndim != 3:
+        raise ValueError(f"logic_discrimination needs [N, T, F] features, got {features.shape}.")
+    if window is not None:
+        if not 2 <= window <= features.shape[1]:
+            raise ValueError(f"window must be in [2, T = {features.shape[1]}], got {window}.")
+        actions = actions[:, : features.shape[1] - 1]
+        # [N, T - W + 1, F, W] -> [N * (T - W + 1), W, F]: every window of W steps
+        features = features.unfold(1, window, 1).flatten(0, 1).transpose(1, 2)
+        actions = actions.unfold(1, window - 1, 1).flatten(0, 1).transpose(1, 2)
+    if features.shape[0] < 2:
         raise ValueError(
-            f"logic_discrimination needs [N >= 2, T, F] features, got {tuple(features.shape)}."
+            f"logic_discrimination needs N >= 2 trajectories (or windows), got {features.shape}."
         )
     count = features.shape[0]
     generator = torch.Generator().manual_seed(seed)

@@ -55,7 +55,7 @@ EVALUATION_FILE = "evaluation.json"
 HEATMAP_FILE = "evaluation_heatmap.npy"
 #: The evaluation env is seeded with ``config seed + HELD_OUT_SEED_OFFSET`` unless told otherwise.
 HELD_OUT_SEED_OFFSET = 10_000
-EVALUATION_VERSION = 2
+EVALUATION_VERSION = 3
 
 
 # ---------------------------------------------------------------------------- discovery, loading
@@ -293,9 +293,10 @@ def evaluate_run(
     features, actions = posterior_transitions(agent.world_model, episodes)
     result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
     result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
-    if features.shape[0] >= 2:
+    window = min(agent.linn.depth + 2, features.shape[1])
+    if features.shape[0] * (features.shape[1] - window + 1) >= 2:
         result["logic_discrimination"] = logic_discrimination(
-            agent.linn, features, actions, seed=seed
+            agent.linn, features, actions, window=window, seed=seed
         )
     heatmap = None
     (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
