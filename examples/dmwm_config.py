@@ -107,7 +107,7 @@ class TrainConfig:
     checkpoint_every: int = 10  # episodes between checkpoints
     logger: str = "csv"  # csv | wandb | tensorboard | none
     wandb_mode: str = "offline"  # offline unless you set online
-    video: bool = False  # record eval and imagination videos (pixels)
+    video: bool = False  # log a real eval episode next to the model's imagination (pixels)
     collector: str = "sync"  # sync | multi_async (several env workers)
     num_workers: int = 2  # env workers for multi_async
     bf16: bool = False  # bf16 autocast for world-model and actor-critic updates

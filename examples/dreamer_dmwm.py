@@ -25,6 +25,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (torchrl.envs does)
 
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import random  # noqa: E402
 import sys  # noqa: E402
@@ -41,7 +42,7 @@ from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs import StepCounter  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators  # noqa: E402
-from torchrl.record.loggers import get_logger  # noqa: E402
+from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from dmwm_config import register_configs  # noqa: E402
@@ -55,7 +56,7 @@ from torchrl_dmwm import (  # noqa: E402
     make_policy,
 )
 from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
-from torchrl_dmwm.evaluation import consistency_by_horizon  # noqa: E402
+from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
 
 register_configs()
 
@@ -156,6 +157,25 @@ def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, rando
     )
 
 
+def build_logger(cfg: DictConfig, run_dir: Path):
+    """TorchRL logger in ``run_dir/logs`` (``None`` for ``logger=none``).
+
+    The csv logger writes videos as mp4 when torchcodec is installed, else as ``.pt`` uint8
+    tensors (``get_logger`` would insist on mp4).
+    """
+    if cfg.logger == "none":
+        return None
+    if cfg.logger == "csv":
+        mp4 = importlib.util.find_spec("torchcodec") is not None
+        return CSVLogger("logs", log_dir=str(run_dir), video_format="mp4" if mp4 else "pt")
+    return get_logger(
+        cfg.logger,
+        logger_name=str(run_dir),
+        experiment_name="logs",
+        wandb_kwargs={"mode": cfg.wandb_mode, "project": "torchrl_dmwm", "config": dict(cfg)},
+    )
+
+
 def optimizer_step(loss, optimizer, module, grad_clip: float) -> float:
     """Backward, clip ``module``'s gradient norm, step; returns the norm before clipping."""
     optimizer.zero_grad(set_to_none=True)
@@ -165,8 +185,11 @@ def optimizer_step(loss, optimizer, module, grad_clip: float) -> float:
     return norm
 
 
-def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> dict:
-    """Deterministic policy for ``eval_episodes`` episodes; consistency of imagination by H."""
+def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, list]:
+    """Deterministic policy for ``eval_episodes`` episodes; consistency of imagination by H.
+
+    Returns the metrics and the episodes.
+    """
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         episodes = [
             eval_env.rollout(frames_per_episode, policy, break_when_any_done=True)
@@ -176,11 +199,12 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> dict:
     length = min(ep.shape[0] for ep in episodes)
     stacked = torch.stack([ep[:length] for ep in episodes])
     by_h = consistency_by_horizon(agent, stacked, horizons=tuple(cfg.consistency_horizons))
-    return {
+    metrics = {
         "return_mean": returns.mean().item(),
         "return_std": returns.std().item() if len(returns) > 1 else 0.0,
         "consistency": {str(h): mean for h, (mean, _) in by_h.items()},
     }
+    return metrics, episodes
 
 
 def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer):
@@ -278,6 +302,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         raise ValueError(f"algo must be one of {', '.join(ALGOS)}, got {cfg.algo!r}.")
     if cfg.obs not in ("state", "pixels"):
         raise ValueError(f"obs must be state or pixels, got {cfg.obs!r}.")
+    if cfg.video and cfg.obs != "pixels":
+        raise ValueError("video=true needs obs=pixels (the videos show decoded frames).")
     OmegaConf.save(cfg, run_dir / "config.yaml")
     seed_everything(cfg.seed)
 
@@ -361,14 +387,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         random.setstate(state["rng"]["random"])
         replay_buffer.loads(run_dir / "replay")
 
-    logger = None
-    if cfg.logger != "none":
-        logger = get_logger(
-            cfg.logger,
-            logger_name=str(run_dir),
-            experiment_name="logs",
-            wandb_kwargs={"mode": cfg.wandb_mode, "project": "torchrl_dmwm", "config": dict(cfg)},
-        )
+    logger = build_logger(cfg, run_dir)
 
     def log(metrics: dict) -> None:
         if logger is not None:
@@ -412,11 +431,15 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         return metrics
 
     def record_eval() -> None:
-        result = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
+        result, episodes = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
         result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
         eval_history.append(result)
         log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
         log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
+        if cfg.video and logger is not None:
+            # the first eval episode, real (left) and imagined open-loop from 5 steps (right)
+            video = imagination_video(agent.world_model, episodes[0], context=5)
+            logger.log_video("eval/real_vs_imagined", video[None], step=counters["env_steps"])
 
     def checkpoint() -> None:
         counters["wall_time_s"] = previous_wall_time + time.time() - start_time

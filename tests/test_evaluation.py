@@ -24,6 +24,7 @@ from torchrl_dmwm.evaluation import (
     filter_posterior,
     find_runs,
     global_chain_diagnostic,
+    imagination_video,
     logic_discrimination,
     logic_heatmap,
     observation_target,
@@ -33,10 +34,12 @@ from torchrl_dmwm.evaluation import (
     stack_episodes,
 )
 from torchrl_dmwm.evaluation.report import FIGURES, main
+from torchrl_dmwm.modules.observation import postprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 WM = dict(belief_dim=16, hidden_dim=16, state_dim=4, embedding_dim=16)
+WM_SMALL = dict(belief_dim=16, hidden_dim=16, state_dim=4)
 DEPTH = 3
 SIZES = dict(
     world_model=WM,
@@ -265,6 +268,36 @@ class TestMetrics:
         heatmap = logic_heatmap(agent, episodes, source=source)
         assert heatmap.shape == (DEPTH, DEPTH) and heatmap.dtype == torch.float32
         assert ((heatmap >= LOW) & (heatmap <= HIGH)).all()
+
+
+def test_imagination_video():
+    torch.manual_seed(0)
+    wm = DMWMWorldModel((3, 64, 64), 1, cnn_channels=4, embedding_dim=128, **WM_SMALL)
+    steps = 7
+    episode = TensorDict(
+        {
+            "action": torch.rand(steps, 1) * 2 - 1,
+            "is_init": torch.arange(steps)[:, None] == 0,
+            ("next", "pixels"): torch.randint(0, 256, (steps, 3, 64, 64), dtype=torch.uint8),
+        },
+        [steps],
+    )
+    video = imagination_video(wm, episode, context=3)
+    assert video.shape == (steps, 3, 64, 128) and video.dtype == torch.uint8
+    assert torch.equal(video[..., :64], episode["next", "pixels"])  # real frames on the left
+    # right: reconstructions of the filtered steps, then the open-loop prior with real actions
+    post = filter_posterior(wm, episode[:3].unsqueeze(0))
+    state, belief = post["next", "state"][0], post["next", "belief"][0]
+    with torch.no_grad():
+        reco = postprocess_pixels(wm.decoder(state, belief), wm.bit_depth)
+        mean, _, _, next_belief = wm.prior(state[-1:], belief[-1:], episode["action"][3:4])
+        predicted = postprocess_pixels(wm.decoder(mean, next_belief), wm.bit_depth)
+    assert torch.equal(video[:3, ..., 64:], reco)
+    assert torch.equal(video[3:4, ..., 64:], predicted)
+    with pytest.raises(ValueError, match="context must be in"):
+        imagination_video(wm, episode, context=0)
+    with pytest.raises(ValueError, match="pixel world model"):
+        imagination_video(DMWMWorldModel((5,), 1, **WM_SMALL), episode)
 
 
 # ------------------------------------------------------------------------------ run dirs, report

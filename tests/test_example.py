@@ -118,5 +118,21 @@ def test_pixel_smoke_run(tmp_path):
     run_dir = tmp_path / "run"
     pixels = ["obs=pixels", "world_model.cnn_channels=4", "world_model.embedding_dim=128"]
     tiny = [a for a in TINY if not a.startswith("world_model.embedding_dim")]
-    run([f"hydra.run.dir={run_dir}", *tiny, *pixels], tmp_path)
+    run([f"hydra.run.dir={run_dir}", *tiny, *pixels, "video=true"], tmp_path)
     check_run_dir(run_dir, "dmwm_ac")
+    videos = sorted((run_dir / "logs" / "videos" / "eval").glob("real_vs_imagined_*.pt"))
+    assert videos, "video=true logs the real and imagined eval episode"
+    video = torch.load(videos[-1])
+    assert video.dtype == torch.uint8 and video.shape[0] == 1
+    assert video.shape[2:] == (3, 64, 128)  # real | imagined, side by side
+
+
+def test_video_needs_pixels(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), "video=true", f"hydra.run.dir={tmp_path / 'run'}", *TINY],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert out.returncode != 0 and "video=true needs obs=pixels" in out.stderr

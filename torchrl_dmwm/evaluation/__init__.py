@@ -5,6 +5,8 @@
 - :func:`open_loop_error`: open-loop observation and reward error with the real actions.
 - :func:`regulariser_satisfaction`, :func:`global_chain_diagnostic`: LINN's logic laws.
 - :func:`logic_heatmap`: the data of the paper's Figure 3.
+- :func:`logic_discrimination`: AUC of true vs mismatched next states (0.5: collapsed LINN).
+- :func:`imagination_video`: a real pixel episode next to the model's open-loop imagination.
 - :func:`evaluate_run`: all of the above for a training run directory, cached on disk.
 - ``python -m torchrl_dmwm.evaluation.report RUN_DIR ... --out DIR``: markdown report and
   figures (:func:`~torchrl_dmwm.evaluation.report.build_report`; needs matplotlib).
@@ -40,6 +42,7 @@ from torchrl_dmwm.evaluation.runs import (
     load_run,
     run_fields,
 )
+from torchrl_dmwm.evaluation.videos import imagination_video
 
 __all__ = [
     "DEFAULT_HORIZONS",
@@ -55,6 +58,7 @@ __all__ = [
     "filter_posterior",
     "find_runs",
     "global_chain_diagnostic",
+    "imagination_video",
     "imagine",
     "load_evaluation",
     "load_run",
