@@ -95,6 +95,7 @@ class TrainConfig:
     total_env_steps: int = 1_000_000  # env steps (after action repeat) to train for
     seed_episodes: int = 5  # episodes with random actions before training
     collect_interval: int = 100  # gradient steps C between two collected episodes
+    pretrain_updates: int = 0  # extra gradient steps on the seed episodes, once (Dreamer-v1)
     batch_size: int = 50  # B: slices per batch
     batch_length: int = 50  # L: steps per slice (Table 3: 50; 64 in the paper preset)
     imagination_horizon: int = 30  # H

@@ -473,13 +473,16 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 
         if counters["episodes"] >= cfg.seed_episodes:
             update_start = time.time()
-            for _ in range(cfg.collect_interval):
+            # Dreamer-v1's "pretrain": extra updates on the seed episodes, once
+            first = counters["updates"] == 0
+            steps = cfg.collect_interval + (cfg.pretrain_updates if first else 0)
+            for _ in range(steps):
                 metrics = update()
                 counters["updates"] += 1
                 if cfg.max_updates is not None and counters["updates"] >= cfg.max_updates:
                     break
             update_time = time.time() - update_start
-            metrics["train/update_time_s"] = update_time / cfg.collect_interval
+            metrics["train/update_time_s"] = update_time / steps
             metrics["train/env_steps_per_s"] = counters["env_steps"] / (time.time() - start_time)
             # one iteration of Algorithm 1: this episode's collection + its C updates
             iteration_time = time.time() - iteration_start
