@@ -101,6 +101,17 @@ def test_dmwm_gd_smoke_run(tmp_path):
         assert values and all(v > 0 for v in values), name
 
 
+def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
+    run_dir = tmp_path / "run"
+    tiny = [a for a in TINY if not a.startswith("max_updates")]
+    args = ["algo=dreamer", f"hydra.run.dir={run_dir}", *tiny, "pretrain_updates=3"]
+    # 2 episodes of 12 steps x action repeat 8: after the seed episode 1 + 3 updates, after the
+    # second one 1 (the pretraining happens once)
+    run([*args, "total_env_steps=192"], tmp_path)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["updates"] == (1 + 3) + 1
+
+
 def test_unknown_algo_is_refused(tmp_path):
     out = subprocess.run(
         [sys.executable, str(SCRIPT), "algo=ppo", f"hydra.run.dir={tmp_path / 'run'}", *TINY],
