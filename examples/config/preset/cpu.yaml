@@ -1,5 +1,5 @@
 # @package _global_
-# The default: state observations, sized for about 30-50 minutes on 2 CPU cores (see the README for
+# The default: state observations, sized for about 40-50 minutes on 2 CPU cores (see the README for
 # the measured returns and wall times).
 obs: state
 total_env_steps: 50000
@@ -17,7 +17,3 @@ linn:
   depth: 10
 feedback:
   imagination_starts: 256
-actor_critic:
-  # Table 3's 1e-4 saturates the actor at +1 within ~5 trained episodes at this update budget
-  # (TorchRL's own Dreamer-v1 does the same); 3e-5 (DreamerV3's actor rate) does not.
-  actor_lr: 3.0e-5
