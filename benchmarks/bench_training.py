@@ -48,8 +48,10 @@ from torchrl.data import (  # noqa: E402
     Unbounded,
 )
 from torchrl.envs import (  # noqa: E402
+    CatTensors,
     Compose,
     DMControlEnv,
+    DoubleToFloat,
     FrameSkipTransform,
     InitTracker,
     ObservationTransform,
@@ -88,19 +90,24 @@ class ResizeFloat(ObservationTransform):
         return observation_spec
 
 
+def torchrl_env(reference, *, state: bool, seed: int = 0) -> TransformedEnv:
+    """cartpole-swingup the TorchRL sota way: frame skip, then ToTensorImage + resize (pixels)."""
+    base = DMControlEnv("cartpole", "swingup", from_pixels=not state, pixels_only=True)
+    transforms = [FrameSkipTransform(ACTION_REPEAT)]
+    if not state:
+        transforms += [ToTensorImage(), ResizeFloat(64)]
+    env = TransformedEnv(base, Compose(*transforms, InitTracker(), RewardSum(), reference.primer()))
+    if state:
+        env.append_transform(DoubleToFloat())
+        env.append_transform(CatTensors(["position", "velocity"], "observation", sort=False))
+    env.set_seed(seed)
+    return env
+
+
 def torchrl_loop(args: argparse.Namespace, scratch: Path) -> list[float]:
     """Seconds of each iteration (collection + updates) of the TorchRL-only loop."""
     reference = make_dreamer_v1(pixels=not args.state, horizon=args.horizon)
-    base = DMControlEnv("cartpole", "swingup", from_pixels=not args.state, pixels_only=True)
-    transforms = [FrameSkipTransform(ACTION_REPEAT)]
-    if not args.state:
-        transforms += [ToTensorImage(), ResizeFloat(64)]
-    env = TransformedEnv(base, Compose(*transforms, InitTracker(), RewardSum(), reference.primer()))
-    if args.state:
-        from torchrl.envs import CatTensors, DoubleToFloat
-
-        env.append_transform(DoubleToFloat())
-        env.append_transform(CatTensors(["position", "velocity"], "observation", sort=False))
+    env = torchrl_env(reference, state=args.state)
     collector = Collector(
         env,
         reference.acting_policy(),
