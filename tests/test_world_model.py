@@ -6,7 +6,7 @@ from torchrl.data import Bounded
 from torchrl.modules import RSSMRollout
 
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
-from torchrl_dmwm.modules.observation import postprocess_pixels, preprocess_pixels
+from torchrl_dmwm.modules.observation import PixelDecoder, postprocess_pixels, preprocess_pixels
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 SIZES = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=32)
@@ -258,3 +258,18 @@ class TestActorCritic:
             from torchrl.data import Unbounded
 
             make_actor(Unbounded((2,)))
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_pixel_decoder_first_layer_as_matmul_equals_torchrl_decoder(channels_last):
+    torch.manual_seed(0)
+    decoder = PixelDecoder(latent_dim=20, channels=4, channels_last=channels_last)
+    state, belief = torch.randn(2, 3, 8), torch.randn(2, 3, 12)
+    ours = decoder(state, belief)
+    reference = decoder.decoder(state, belief)  # TorchRL's ObsDecoder, convolution throughout
+    assert ours.shape == reference.shape == (2, 3, 3, 64, 64)
+    torch.testing.assert_close(ours, reference, atol=1e-5, rtol=1e-5)
+    grads = torch.autograd.grad(ours.square().sum(), list(decoder.parameters()))
+    expected = torch.autograd.grad(reference.square().sum(), list(decoder.parameters()))
+    for got, want in zip(grads, expected, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
