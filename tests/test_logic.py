@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from benchmarks.bench_linn import synthetic_system  # the benchmark's system: one definition
 from torchrl_dmwm.modules.logic import LINN
 
 F_DIM, A_DIM, D = 6, 2, 8
@@ -342,21 +343,6 @@ def test_regularisers_decrease_under_sgd():
         assert after[k] < factors.get(k, 0.25) * before[k], (k, before[k], after[k])
 
 
-def linear_system(n: int, steps: int, generator: torch.Generator):
-    """Deterministic z_{t+1} = tanh(A z_t + B a_t) with fixed random A (spectral norm 1.2), B."""
-    g = torch.Generator().manual_seed(1234)
-    a_mat = torch.randn(F_DIM, F_DIM, generator=g)
-    a_mat = 1.2 * a_mat / torch.linalg.matrix_norm(a_mat, 2)
-    b_mat = torch.randn(F_DIM, A_DIM, generator=g)
-    z = torch.randn(n, F_DIM, generator=generator)
-    actions = torch.rand(n, steps - 1, A_DIM, generator=generator) * 2 - 1
-    states = [z]
-    for t in range(steps - 1):
-        z = torch.tanh(z @ a_mat.T + actions[:, t] @ b_mat.T)
-        states.append(z)
-    return torch.stack(states, 1), actions
-
-
 def train_on_system(negatives: int, cross: str, steps: int = 300, seed: int = 0) -> float:
     """Adam 1e-3, batch 32 x T 8, depth 3; last-step AUC of true vs mismatched next states."""
     torch.manual_seed(seed)
@@ -364,12 +350,12 @@ def train_on_system(negatives: int, cross: str, steps: int = 300, seed: int = 0)
     optimiser = torch.optim.Adam(linn.parameters(), lr=1e-3)
     data = torch.Generator().manual_seed(100 + seed)
     for _ in range(steps):
-        features, actions = linear_system(32, 8, data)
+        features, actions = synthetic_system(32, 8, data)
         loss = linn.loss(features, actions)["loss_s2"]
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-    features, actions = linear_system(512, 8, torch.Generator().manual_seed(7))
+    features, actions = synthetic_system(512, 8, torch.Generator().manual_seed(7))
     mismatched = features.clone()
     mismatched[:, -1] = features.roll(1, 0)[:, -1]  # another trajectory's final state
     linn.eval()
