@@ -37,6 +37,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
+from torchrl_dmwm.evaluation.metrics import auc  # noqa: E402
 from torchrl_dmwm.modules.logic import LINN  # noqa: E402
 
 try:  # run as ``python -m benchmarks.bench_linn`` or imported by the combined benchmark
@@ -179,11 +180,10 @@ def synthetic_quality(cross: str, negatives: int, *, steps: int = 300, seed: int
         pos = linn.consistency(features, actions)[:, -1]
         neg = linn.consistency(mismatched, actions)[:, -1]
         out = linn.loss(features, actions)
-    diff = pos[:, None] - neg[None, :]
-    auc = ((diff > 0).float().mean() + 0.5 * (diff == 0).float().mean()).item()
+    score = auc(pos, neg)
     floor = torch.sigmoid(torch.tensor(-linn.kappa)).item()
     excess = sum(out[f"r{i}"].item() - floor for i in range(1, 15)) / 14
-    return auc, excess
+    return score, excess
 
 
 def quality_rows(args: argparse.Namespace) -> list[dict]:

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from benchmarks.bench_linn import synthetic_system  # the benchmark's system: one definition
+from torchrl_dmwm.evaluation.metrics import auc
 from torchrl_dmwm.modules.logic import LINN
 
 F_DIM, A_DIM, D = 6, 2, 8
@@ -56,12 +57,6 @@ def reference_implications(linn: LINN, features, actions) -> torch.Tensor:
         for k in range(linn.depth + 1):
             phi[k, ..., t, :] = linn.logic_imply(chains[k, ..., t, :], v_next)
     return phi
-
-
-def auc(pos: torch.Tensor, neg: torch.Tensor) -> float:
-    """Mann-Whitney AUC: P(pos > neg) + 0.5 P(pos == neg)."""
-    diff = pos[:, None] - neg[None, :]
-    return ((diff > 0).float().mean() + 0.5 * (diff == 0).float().mean()).item()
 
 
 # --------------------------------------------------------------------------- operators
