@@ -79,6 +79,9 @@ class ActorCriticConfig:
     eps: float = 1e-4
     gamma: float = 0.99
     lmbda: float = 0.95
+    # Not in the paper (DreamerV2/V3): -weight * entropy of the actor on imagined states,
+    # summed over the horizon like TorchRL's actor loss sums the λ-returns. 0 is the paper's.
+    entropy_weight: float = 0.0
 
 
 @dataclass

@@ -57,6 +57,7 @@ from torchrl_dmwm import (  # noqa: E402
 )
 from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
+from torchrl_dmwm.objectives import imagined_actor_entropy  # noqa: E402
 
 register_configs()
 
@@ -416,9 +417,11 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         starts = batch.get("next").select("state", "belief").reshape(-1)
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             actor_td, imagined = actor_loss(starts)
-        grad_norms["actor"] = optimizer_step(
-            actor_td["loss_actor"], actor_optim, agent.actor, cfg.grad_clip
-        )
+            loss_actor = actor_td["loss_actor"]
+            if ac.entropy_weight > 0:
+                entropy = imagined_actor_entropy(agent.actor, imagined)
+                loss_actor = loss_actor - ac.entropy_weight * entropy.sum(-1).mean()
+        grad_norms["actor"] = optimizer_step(loss_actor, actor_optim, agent.actor, cfg.grad_clip)
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             value_td, _ = value_loss(imagined)
         grad_norms["value"] = optimizer_step(
@@ -426,6 +429,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         )
         metrics = {f"train/{k}": v.item() for k, v in losses.items()}
         metrics["train/loss_actor"] = actor_td["loss_actor"].item()
+        if ac.entropy_weight > 0:
+            metrics["train/actor_entropy"] = entropy.mean().item()
         metrics["train/loss_value"] = value_td["loss_value"].item()
         metrics.update({f"train/grad_norm_{k}": v for k, v in grad_norms.items()})
         return metrics
