@@ -1,0 +1,131 @@
+"""Actor lock-in diagnosis: does a run's imagination rank policies the way the real env does?
+
+For a training run's checkpoint, it scores a few fixed policies twice: in the real env (return
+of one episode each) and in the run's imagination, the way ``DreamerActorLoss`` sees them: ``H``
+prior-mean steps from the posterior states of real random-action episodes, the discounted sum of
+predicted rewards and the bootstrap ``γ^H v(s_H)`` of the learned value. Policies: the actor
+(deterministic), uniform random, and constant actions from -1 to 1 (every action dimension set
+to the same value).
+
+What it showed on the cpu preset's seed-0 runs (state cartpole-swingup, 50k env steps): both
+actors sit at a bound (dreamer at +1, dmwm_ac at -1) although their own imagination rates other
+actions higher (dreamer: constant 0 scores 62.7 against the actor's 58.7; dmwm_ac: constant +1
+79.0 against 43.8): at the bound the tanh-squashed actor has no gradient left. Earlier in a run
+the value locks the actor in: after 10 episodes of ``algo=dreamer world_model.free_nats=0.3
+exploration_noise=1.0``, ``v(s_H)`` is 37.8 after constant +1 (the actor's side) and -13.5 after
+-1, although rewards are never negative and the real returns of ±1 are equal (75.0 and 74.5);
+constant ±0.5 earns 152 in the real env.
+
+    python benchmarks/imagined_vs_real.py RUN_DIR [--horizon 15] [--episodes 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+
+from torchrl_dmwm import DMWMAgent, make_env, make_policy  # noqa: E402
+from torchrl_dmwm.evaluation.metrics import filter_posterior  # noqa: E402
+
+CONSTANTS = (-1.0, -0.5, 0.0, 0.5, 1.0)
+
+
+def action_fn(name, agent: DMWMAgent, action_dim: int):
+    """``(state, belief) -> action`` of one scored policy."""
+    if name == "actor":
+
+        def act(state, belief):
+            td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
+            return agent.actor(td).get("action")
+
+        return act
+    if name == "random":
+        return lambda state, belief: torch.rand(*state.shape[:-1], action_dim) * 2 - 1
+    return lambda state, belief: torch.full((*state.shape[:-1], action_dim), float(name))
+
+
+@torch.no_grad()
+def imagined_score(agent, act, state, belief, horizon: int, gamma: float) -> tuple[float, ...]:
+    """Mean discounted imagined reward, bootstrap value and their sum over the starts."""
+    world_model, rewards, discount = agent.world_model, 0.0, 1.0
+    for _ in range(horizon):
+        mean, _, _, belief = world_model.prior(state, belief, act(state, belief))
+        state = mean
+        rewards = rewards + discount * world_model.reward_net(state, belief).squeeze(-1)
+        discount *= gamma
+    td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
+    value = agent.value(td).get("state_value").squeeze(-1)
+    return rewards.mean().item(), value.mean().item(), (rewards + discount * value).mean().item()
+
+
+@torch.no_grad()
+def real_return(env, agent, policy_name, steps: int) -> float:
+    """Return of one real episode (the actor through the world model's posterior filter)."""
+    if policy_name == "actor":
+        policy = make_policy(agent.world_model, agent.actor, env.action_spec, exploration_noise=0)
+        env = env.append_transform(policy.make_tensordict_primer())
+        episode = env.rollout(steps, policy)
+    elif policy_name == "random":
+        episode = env.rollout(steps)
+    else:
+        constant = torch.full(env.action_spec.shape, float(policy_name))
+        episode = env.rollout(steps, lambda td: td.set("action", constant))
+    return episode["next", "reward"].sum().item()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--horizon", type=int, default=15, help="imagined steps H")
+    parser.add_argument("--gamma", type=float, default=0.99)
+    parser.add_argument("--episodes", type=int, default=4, help="random episodes for the starts")
+    parser.add_argument("--seed", type=int, default=7)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    checkpoint = torch.load(args.run_dir / "checkpoints" / "last.pt", weights_only=False)
+    agent = DMWMAgent.from_checkpoint(checkpoint["agent"]).eval()
+    spec = checkpoint["env"]
+
+    def env_factory():
+        return make_env(
+            spec["name"],
+            from_pixels=spec["from_pixels"],
+            image_size=spec["image_size"],
+            action_repeat=spec["action_repeat"],
+            max_episode_steps=spec["max_episode_steps"],
+            seed=args.seed,
+        )
+
+    env = env_factory()
+    steps = 10_000  # the env's own limit ends the episode
+    episodes = torch.stack([env.rollout(steps) for _ in range(args.episodes)])
+    posterior = filter_posterior(agent.world_model, episodes)
+    state = posterior["next", "state"].flatten(0, -2)
+    belief = posterior["next", "belief"].flatten(0, -2)
+    action_dim = env.action_spec.shape[-1]
+    print(f"{args.run_dir}: {checkpoint['counters']['episodes']} episodes, {len(state)} starts")
+    print("| policy | real return | imagined rewards | v(s_H) | imagined total |")
+    print("|---|---|---|---|---|")
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for name in ("actor", "random", *CONSTANTS):
+            act = action_fn(name, agent, action_dim)
+            rewards, value, total = imagined_score(
+                agent, act, state, belief, args.horizon, args.gamma
+            )
+            real = real_return(env_factory(), agent, name, steps)
+            print(f"| {name} | {real:.1f} | {rewards:.2f} | {value:.2f} | {total:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
