@@ -58,6 +58,17 @@ def _mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(in_features, hidden), nn.ReLU(), nn.Linear(hidden, out_features))
 
 
+def _positions(x: Tensor, lead: torch.Size, index: Tensor | None = None) -> Tensor:
+    """Flat position in ``x`` ``[..., d]`` of each entry of the broadcast ``lead`` shape, ``[N]``.
+
+    With ``index``, entry ``[..., p]`` reads ``x``'s position ``index[p]`` along dim ``-2``.
+    """
+    positions = torch.arange(x[..., 0].numel(), device=x.device).view(x.shape[:-1])
+    if index is not None:
+        positions = positions.index_select(-1, index)
+    return positions.expand(lead).reshape(-1)
+
+
 class BilinearCross(nn.Module):
     """Full bilinear cross term ``out_k = sum_ij K_kij x_i y_j`` (d^3 weights).
 
@@ -119,9 +130,18 @@ class NotOperator(nn.Module):
         self.mlp = _mlp(dim, hidden, dim)
 
     def forward(self, x: Tensor) -> Tensor:
-        """Negates ``x`` ``[..., d]``; the result has the MLP's compute dtype."""
-        h = self.mlp(x)
-        return x.to(h.dtype) + h
+        """Negates ``x`` ``[..., d]``; the result has the MLP's compute dtype.
+
+        The ReLU runs in place and the second layer accumulates onto the residual (one GEMM
+        into ``x``, then the bias), so no ``[..., d]`` temporary is allocated beyond the hidden
+        layer and the result.
+        """
+        first, second = self.mlp[0], self.mlp[2]
+        hidden = F.relu(first(x), inplace=True)
+        flat = hidden.reshape(-1, hidden.shape[-1])
+        weight = second.weight.to(hidden.dtype)
+        out = torch.addmm(x.to(hidden.dtype).reshape(-1, x.shape[-1]), flat, weight.t())
+        return out.add_(second.bias.to(out.dtype)).view(hidden.shape[:-1] + (x.shape[-1],))
 
 
 class BinaryOperator(nn.Module):
@@ -132,11 +152,12 @@ class BinaryOperator(nn.Module):
     :attr:`deterministic` is set, the order is kept.
 
     Two evaluation paths compute the same function. Operands of equal shape are concatenated
-    (``joint``). Operands that broadcast, such as the chains of every depth ``[K, ..., d]``
-    against the shared next state ``[..., d]`` in IMPLY, take the ``split`` path: the first MLP
-    layer and the cross term are linear in each operand, so each operand is projected on its own
-    (un-broadcast) shape and only the projections are broadcast, with the random swap applied to
-    the hidden pre-activation. For the bilinear cross this precomputes ``K·y`` once for the
+    (``joint``; a random swap gathers ``[x; y]`` or ``[y; x]`` per entry). Operands that
+    broadcast, such as the chains of every depth against the shared next state in IMPLY, take
+    the ``split`` path: the first MLP layer and the low-rank factors are linear in each operand
+    (``W1 [a; b] = W_a a + W_b b``), so ``y`` is projected on its own (un-broadcast) shape, and
+    under a random swap the entries are sorted by order so that each one projects ``x`` through
+    the one slot it sits in. For the bilinear cross this precomputes ``K·y`` once for the
     smaller operand (``d^3`` per shared vector, then ``d^2`` per broadcast element instead of
     ``d^3``).
 
@@ -182,50 +203,100 @@ class BinaryOperator(nn.Module):
         return self._split(x, y, shape, swap, index)
 
     def _joint(self, x: Tensor, y: Tensor, swap: Tensor | None) -> Tensor:
-        if swap is not None:
-            x, y = torch.where(swap, y, x), torch.where(swap, x, y)
-        z = torch.cat([x, y], dim=-1)
+        d = self.dim
+        if swap is None:
+            z = torch.cat([x, y], dim=-1)
+        else:  # [x; y] or [y; x] per entry: one gather from the stacked pairs (where is slower)
+            pairs = torch.stack([x, y], -2).reshape(-1, d)
+            first = 2 * torch.arange(pairs.shape[0] // 2, device=x.device) + swap.reshape(-1)
+            rows = torch.stack([first, first + 1 - 2 * swap.reshape(-1)], -1).reshape(-1)
+            z = pairs.index_select(0, rows).view(x.shape[:-1] + (2 * d,))
+        pre = self.mlp[0](z)
+        if isinstance(self.cross, LowRankCross):  # U a, V b as one GEMM: [U 0; 0 V] [a; b]
+            u, v = self.cross.left.weight, self.cross.right.weight
+            low = F.linear(z, torch.cat([F.pad(u, (0, d)), F.pad(v, (d, 0))]))
+            left, right = low.split(u.shape[0], -1)
+            return self._head(pre, left * right)
+        out = self._head(pre, None)
+        if self.cross is None:
+            return out
+        a, b = z.unflatten(-1, (2, d)).unbind(-2)
+        return out + self.cross(a, b).to(out.dtype)
+
+    def _head(self, pre: Tensor, low_rank: Tensor | None) -> Tensor:
+        """``W2 f(pre) + b2 (+ P low_rank)`` (Eq. 4-5 after the first layer), ``[..., d]``.
+
+        ``pre`` is a fresh first-layer output, so the ReLU runs in place; with the low-rank
+        cross term the second layer is one GEMM accumulated into ``P (U a ⊙ V b) + b2``.
+        """
+        second = self.mlp[2]
+        hidden = F.relu(pre, inplace=True)
+        if low_rank is None:
+            return second(hidden)
+        flat = hidden.reshape(-1, self.hidden)
+        out = F.linear(low_rank.reshape(flat.shape[0], -1), self.cross.out.weight, second.bias)
+        out = out.addmm_(flat, second.weight.to(out.dtype).t())
+        return out.view(hidden.shape[:-1] + (self.dim,))
+
+    def _head_of(self, px: Tensor, py: Tensor) -> Tensor:
+        """:meth:`_head` of the per-operand projections ``px`` (first slot), ``py`` (second)."""
         if not isinstance(self.cross, LowRankCross):
-            out = self.mlp(z)
-            return out if self.cross is None else out + self.cross(x, y).to(out.dtype)
-        # one GEMM for the first layer and the low-rank projections: [W1; U 0; 0 V] [x; y]
-        first, cross, d = self.mlp[0], self.cross, self.dim
-        u, v = cross.left.weight, cross.right.weight
-        weight = torch.cat([first.weight, F.pad(u, (0, d)), F.pad(v, (d, 0))])
-        bias = F.pad(first.bias, (0, u.shape[0] + v.shape[0]))
-        pre, left, right = F.linear(z, weight, bias).split(
-            [self.hidden, u.shape[0], v.shape[0]], -1
-        )
-        out = self.mlp[2](self.mlp[1](pre))
-        return out + cross.out(left * right).to(out.dtype)
+            return self._head(px + py, None)
+        # split (not slicing): its backward is one cat, not a zero-filled buffer per slice
+        sizes = [self.hidden, self.cross.left.weight.shape[0]]
+        (px, px_low), (py, py_low) = px.split(sizes, -1), py.split(sizes, -1)
+        return self._head(px + py, px_low * py_low)
+
+    def _slot_weights(self) -> tuple[Tensor, Tensor, Tensor]:
+        """Per-operand projections ``[W_a; U]``, ``[W_b; V]`` and the bias ``[b1; 0]``.
+
+        ``W1 [a; b] + b1 = W_a a + W_b b + b1`` and the low-rank factors ``U a``, ``V b`` are
+        linear in each operand; the first slot takes ``W_a`` (and ``U``), the second ``W_b``
+        (and ``V``). The bias rides on the second slot's projections.
+        """
+        first, d = self.mlp[0], self.dim
+        slot_a, slot_b, bias = first.weight[:, :d], first.weight[:, d:], first.bias
+        if isinstance(self.cross, LowRankCross):
+            slot_a = torch.cat([slot_a, self.cross.left.weight])
+            slot_b = torch.cat([slot_b, self.cross.right.weight])
+            bias = F.pad(bias, (0, self.cross.left.weight.shape[0]))
+        return slot_a, slot_b, bias
 
     def _split(self, x: Tensor, y: Tensor, shape: torch.Size, swap, index=None) -> Tensor:
-        first, d = self.mlp[0], self.dim
-        weights = [first.weight[:, :d], first.weight[:, d:]]
-        lowrank = isinstance(self.cross, LowRankCross)
-        if lowrank:
-            weights += [self.cross.left.weight, self.cross.right.weight]
-        stacked = torch.cat(weights)  # [2h (+2r), d]: W_a, W_b (, U, V)
-        sizes = [w.shape[0] for w in weights]
-        # split (not slicing): its backward is one cat, not a zero-filled buffer per slice
-        py = F.linear(y, stacked)
+        slot_a, slot_b, bias = self._slot_weights()
+        if swap is None:
+            py = F.linear(y, slot_b, bias)
+            py = py if index is None else py.index_select(-2, index)
+            out = self._head_of(F.linear(x, slot_a), py)
+        else:
+            out = self._sorted(x, y, shape, swap, index, slot_a, slot_b, bias)
+        if not isinstance(self.cross, BilinearCross):
+            return out
         if index is not None:
-            py = py.index_select(-2, index)
-        px, py = F.linear(x, stacked).split(sizes, -1), py.split(sizes, -1)
+            return out + self._bilinear_gathered(x, y, index, shape, swap).to(out.dtype)
+        return out + self._bilinear_split(x, y, shape, swap).to(out.dtype)
 
-        def pick(when_swapped: Tensor, when_kept: Tensor) -> Tensor:
-            return when_kept if swap is None else torch.where(swap, when_swapped, when_kept)
+    def _sorted(self, x, y, shape, swap, index, slot_a, slot_b, bias) -> Tensor:
+        """The MLP (and low-rank) part with random order, entries sorted by their order.
 
-        # kept order (x, y) -> W_a x + W_b y; swapped (y, x) -> W_a y + W_b x
-        pre = pick(py[0] + px[1], px[0] + py[1])
-        out = self.mlp[2](self.mlp[1](pre + first.bias.to(pre.dtype)))
-        if lowrank:  # U a * V b with (a, b) = (x, y) kept, (y, x) swapped
-            out = out + self.cross.out(pick(py[2], px[2]) * pick(px[3], py[3])).to(out.dtype)
-        elif self.cross is not None and index is not None:
-            out = out + self._bilinear_gathered(x, y, index, shape, swap).to(out.dtype)
-        elif self.cross is not None:
-            out = out + self._bilinear_split(x, y, shape, swap).to(out.dtype)
-        return out
+        Kept entries put ``x`` in the first slot, swapped ones in the second, so with the kept
+        entries first each operand needs one projection per entry (not one per slot and a
+        ``where``): ``x`` is gathered in sorted order, ``y``'s projections in both slots are a
+        table over its own vectors, and the result is scattered back.
+        """
+        d, lead = self.dim, shape[:-1]
+        flat_swap = swap.expand(lead + (1,)).reshape(-1)
+        kept, swapped = (~flat_swap).nonzero().squeeze(1), flat_swap.nonzero().squeeze(1)
+        order = torch.cat([kept, swapped])
+        xs = x.reshape(-1, d).index_select(0, _positions(x, lead)[order])
+        x_kept, x_swapped = xs.split([kept.shape[0], swapped.shape[0]])
+        px = torch.cat([F.linear(x_kept, slot_a), F.linear(x_swapped, slot_b)])
+        # table row 2p: y_p in the second slot (kept), 2p + 1: in the first (swapped)
+        table = F.linear(y.reshape(-1, d), torch.cat([slot_b, slot_a]), torch.cat([bias, bias]))
+        rows = 2 * _positions(y, lead, index)[order] + flat_swap[order]
+        py = table.view(-1, slot_a.shape[0]).index_select(0, rows)
+        out = self._head_of(px, py)
+        return out.new_empty(out.shape).index_copy(0, order, out).view(shape)
 
     def _bilinear_matrices(self, flat: Tensor) -> tuple[Tensor, Tensor]:
         """``K·s`` for ``s`` ``[m, d]`` in the first and in the second slot: two ``[m, d, d]``."""
