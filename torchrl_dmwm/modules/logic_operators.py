@@ -69,6 +69,23 @@ def _positions(x: Tensor, lead: torch.Size, index: Tensor | None = None) -> Tens
     return positions.expand(lead).reshape(-1)
 
 
+class _PermuteRows(torch.autograd.Function):
+    """``x.index_select(0, perm)`` for a permutation: the backward gathers with ``inverse``.
+
+    (``index_select``'s own backward scatter-adds into a zero-filled buffer.)
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, perm: Tensor, inverse: Tensor) -> Tensor:
+        ctx.save_for_backward(perm, inverse)
+        return x.index_select(0, perm)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        perm, inverse = ctx.saved_tensors
+        return _PermuteRows.apply(grad, inverse, perm), None, None
+
+
 class BilinearCross(nn.Module):
     """Full bilinear cross term ``out_k = sum_ij K_kij x_i y_j`` (d^3 weights).
 
@@ -137,11 +154,10 @@ class NotOperator(nn.Module):
         layer and the result.
         """
         first, second = self.mlp[0], self.mlp[2]
-        hidden = F.relu(first(x), inplace=True)
-        flat = hidden.reshape(-1, hidden.shape[-1])
-        weight = second.weight.to(hidden.dtype)
-        out = torch.addmm(x.to(hidden.dtype).reshape(-1, x.shape[-1]), flat, weight.t())
-        return out.add_(second.bias.to(out.dtype)).view(hidden.shape[:-1] + (x.shape[-1],))
+        flat = x.reshape(-1, x.shape[-1])  # 2-D: the GEMM outputs are not views (in place)
+        hidden = F.relu(first(flat), inplace=True)
+        out = torch.addmm(flat.to(hidden.dtype), hidden, second.weight.to(hidden.dtype).t())
+        return out.add_(second.bias.to(out.dtype)).view(x.shape)
 
 
 class BinaryOperator(nn.Module):
@@ -203,25 +219,26 @@ class BinaryOperator(nn.Module):
         return self._split(x, y, shape, swap, index)
 
     def _joint(self, x: Tensor, y: Tensor, swap: Tensor | None) -> Tensor:
-        d = self.dim
+        d, lead = self.dim, x.shape[:-1]
+        # z is 2-D, so that the GEMM outputs are not views (their ReLU runs in place)
         if swap is None:
-            z = torch.cat([x, y], dim=-1)
+            z = torch.cat([x, y], dim=-1).view(-1, 2 * d)
         else:  # [x; y] or [y; x] per entry: one gather from the stacked pairs (where is slower)
-            pairs = torch.stack([x, y], -2).reshape(-1, d)
+            pairs = torch.stack([x, y], -2).view(-1, d)
             first = 2 * torch.arange(pairs.shape[0] // 2, device=x.device) + swap.reshape(-1)
-            rows = torch.stack([first, first + 1 - 2 * swap.reshape(-1)], -1).reshape(-1)
-            z = pairs.index_select(0, rows).view(x.shape[:-1] + (2 * d,))
+            rows = torch.stack([first, first + 1 - 2 * swap.reshape(-1)], -1).view(-1)
+            z = _PermuteRows.apply(pairs, rows, rows).view(-1, 2 * d)
         pre = self.mlp[0](z)
         if isinstance(self.cross, LowRankCross):  # U a, V b as one GEMM: [U 0; 0 V] [a; b]
             u, v = self.cross.left.weight, self.cross.right.weight
             low = F.linear(z, torch.cat([F.pad(u, (0, d)), F.pad(v, (d, 0))]))
             left, right = low.split(u.shape[0], -1)
-            return self._head(pre, left * right)
+            return self._head(pre, left * right).view(lead + (d,))
         out = self._head(pre, None)
-        if self.cross is None:
-            return out
-        a, b = z.unflatten(-1, (2, d)).unbind(-2)
-        return out + self.cross(a, b).to(out.dtype)
+        if self.cross is not None:
+            a, b = z.view(-1, 2, d).unbind(1)
+            out = out + self.cross(a, b).to(out.dtype)
+        return out.view(lead + (d,))
 
     def _head(self, pre: Tensor, low_rank: Tensor | None) -> Tensor:
         """``W2 f(pre) + b2 (+ P low_rank)`` (Eq. 4-5 after the first layer), ``[..., d]``.
@@ -288,7 +305,13 @@ class BinaryOperator(nn.Module):
         flat_swap = swap.expand(lead + (1,)).reshape(-1)
         kept, swapped = (~flat_swap).nonzero().squeeze(1), flat_swap.nonzero().squeeze(1)
         order = torch.cat([kept, swapped])
-        xs = x.reshape(-1, d).index_select(0, _positions(x, lead)[order])
+        inverse = torch.empty_like(order).index_copy_(
+            0, order, torch.arange(order.shape[0], device=order.device)
+        )
+        if x.shape == shape:
+            xs = _PermuteRows.apply(x.reshape(-1, d), order, inverse)
+        else:
+            xs = x.reshape(-1, d).index_select(0, _positions(x, lead)[order])
         x_kept, x_swapped = xs.split([kept.shape[0], swapped.shape[0]])
         px = torch.cat([F.linear(x_kept, slot_a), F.linear(x_swapped, slot_b)])
         # table row 2p: y_p in the second slot (kept), 2p + 1: in the first (swapped)
@@ -296,7 +319,7 @@ class BinaryOperator(nn.Module):
         rows = 2 * _positions(y, lead, index)[order] + flat_swap[order]
         py = table.view(-1, slot_a.shape[0]).index_select(0, rows)
         out = self._head_of(px, py)
-        return out.new_empty(out.shape).index_copy(0, order, out).view(shape)
+        return _PermuteRows.apply(out, inverse, order).view(shape)
 
     def _bilinear_matrices(self, flat: Tensor) -> tuple[Tensor, Tensor]:
         """``K·s`` for ``s`` ``[m, d]`` in the first and in the second slot: two ``[m, d, d]``."""
