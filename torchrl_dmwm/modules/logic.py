@@ -419,19 +419,34 @@ class LINN(nn.Module):
         packed = torch.cat(blocks, -2)  # every distinct conjunction once, [..., P, d]
         v_next = v[..., 1:, :]
         if self.sum_depths:  # IMPLY once per distinct (depth, t), weighted by its multiplicity
-            x, index, weights = packed, layout.time, layout.weights
+            # block by block: block j pairs with the next states at t >= j (same shape, no
+            # gather), and each block's operands stay cache-sized
+            xs, starts, weights = blocks, range(len(blocks)), layout.weights
         else:
-            x, index, weights = self._deepest(blocks), None, None
-        not_x = self.logic_not(x)
-        phi = self.or_op(not_x, v_next, index)
-        cos_t, cos_f = self._cosines(phi, self.true_vector, self.false_vector).unbind(-1)
+            xs, starts, weights = [self._deepest(blocks)], [0], None
+        not_xs = [self.logic_not(x) for x in xs]
+        targets = torch.stack([self.true_vector, self.false_vector])
+        cos_t, cos_f = torch.cat(
+            [
+                self._cosines(self.or_op(not_x, v_next[..., j:, :]), targets)
+                for not_x, j in zip(not_xs, starts, strict=True)
+            ],
+            -2,
+        ).unbind(-1)
         s_t = torch.sigmoid(self.kappa * cos_t)
         per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
         loss_logic = layout.weighted_mean(per_entry, weights)
         negative_term = None
         if negatives > 0 and v_next[..., 0].numel() >= 2:
             wrong = self._mismatched(v_next, negatives)  # [negatives, ..., T-1, d]
-            cos_neg = self._cosines(self.or_op(not_x, wrong, index), self.true_vector)[..., 0]
+            true = self.true_vector[None]
+            cos_neg = torch.cat(
+                [
+                    self._cosines(self.or_op(not_x, wrong[..., j:, :]), true)
+                    for not_x, j in zip(not_xs, starts, strict=True)
+                ],
+                -2,
+            )[..., 0]
             logsig = nn.functional.logsigmoid
             bce = -logsig(self.kappa * cos_t) - logsig(-self.kappa * cos_neg).mean(0)
             negative_term = layout.weighted_mean(bce, weights)
@@ -498,11 +513,11 @@ class LINN(nn.Module):
         return out
 
     @staticmethod
-    def _cosines(x: Tensor, *targets: Tensor) -> Tensor:
-        """``cos(x, target)`` for a few targets at once, ``[..., n]``, one fp32 matmul."""
+    def _cosines(x: Tensor, targets: Tensor) -> Tensor:
+        """``cos(x, target)`` for the targets ``[n, d]`` at once, ``[..., n]``, one fp32 matmul."""
         with torch.autocast(x.device.type, enabled=False):
             x = x.to(torch.promote_types(x.dtype, torch.float32))
-            units = unit_vectors(torch.stack(torch.broadcast_tensors(*targets))).to(x.dtype)
+            units = unit_vectors(targets).to(x.dtype)
             return (x @ units.t()) / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
     def _mismatched(self, v_next: Tensor, negatives: int) -> Tensor:
