@@ -175,12 +175,17 @@ class LINN(nn.Module):
         ``t >= j`` only, because for ``t < j`` the chain has stopped growing
         (``chain^j_t = chain^t_t``, the first entry of block ``t``).
         """
+        return list(self._iter_blocks(c, depth))
+
+    def _iter_blocks(self, c: Tensor, depth: int):
+        """:meth:`_blocks` one at a time, each computed when asked for."""
         steps = c.shape[-2]
-        blocks = [c]
+        block = c
+        yield block
         for j in range(1, min(depth, steps - 1) + 1):
             # chain^j_t = AND(c_{t-j}, chain^{j-1}_t) for t >= j
-            blocks.append(self.logic_and(c[..., : steps - j, :], blocks[-1][..., 1:, :]))
-        return blocks
+            block = self.logic_and(c[..., : steps - j, :], block[..., 1:, :])
+            yield block
 
     @staticmethod
     def _deepest(blocks: list[Tensor]) -> Tensor:
@@ -414,36 +419,34 @@ class LINN(nn.Module):
     def _logic_fold(self, v: Tensor, c: Tensor, negatives: int) -> _LogicFold:
         """Eq. 12 over the chain of ``c`` with next states ``v[..., 1:, :]``."""
         steps, depth = c.shape[-2], self.depth
-        blocks = self._blocks(c, depth)
+        v_next = v[..., 1:, :]
+        units = unit_vectors(torch.stack([self.true_vector, self.false_vector]))
+        blocks, not_xs, cosines = [], [], []
+        for block in self._iter_blocks(c, depth):
+            if self.sum_depths:  # IMPLY once per distinct (depth, t), weighted by multiplicity:
+                # block j right after the AND that makes it (still in cache), against the next
+                # states at t >= j (the same shape, so nothing is gathered)
+                not_xs.append(self.logic_not(block))
+                y = v_next[..., len(blocks) :, :]
+                cosines.append(self._cosines(self.or_op(not_xs[-1], y), units))
+            blocks.append(block)
         layout = _Layout(steps, len(blocks), depth, c.device)
         packed = torch.cat(blocks, -2)  # every distinct conjunction once, [..., P, d]
-        v_next = v[..., 1:, :]
-        if self.sum_depths:  # IMPLY once per distinct (depth, t), weighted by its multiplicity
-            # block by block: block j pairs with the next states at t >= j (same shape, no
-            # gather), and each block's operands stay cache-sized
-            xs, starts, weights = blocks, range(len(blocks)), layout.weights
-        else:
-            xs, starts, weights = [self._deepest(blocks)], [0], None
-        not_xs = [self.logic_not(x) for x in xs]
-        targets = torch.stack([self.true_vector, self.false_vector])
-        cos_t, cos_f = torch.cat(
-            [
-                self._cosines(self.or_op(not_x, v_next[..., j:, :]), targets)
-                for not_x, j in zip(not_xs, starts, strict=True)
-            ],
-            -2,
-        ).unbind(-1)
+        weights = layout.weights if self.sum_depths else None
+        if not self.sum_depths:
+            not_xs = [self.logic_not(self._deepest(blocks))]
+            cosines = [self._cosines(self.or_op(not_xs[0], v_next), units)]
+        cos_t, cos_f = torch.cat(cosines, -2).unbind(-1)
         s_t = torch.sigmoid(self.kappa * cos_t)
         per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
         loss_logic = layout.weighted_mean(per_entry, weights)
         negative_term = None
         if negatives > 0 and v_next[..., 0].numel() >= 2:
             wrong = self._mismatched(v_next, negatives)  # [negatives, ..., T-1, d]
-            true = self.true_vector[None]
-            cos_neg = torch.cat(
+            cos_neg = torch.cat(  # not_xs[j] pairs with the next states at t >= j
                 [
-                    self._cosines(self.or_op(not_x, wrong[..., j:, :]), true)
-                    for not_x, j in zip(not_xs, starts, strict=True)
+                    self._cosines(self.or_op(not_x, wrong[..., j:, :]), units[:1])
+                    for j, not_x in enumerate(not_xs)
                 ],
                 -2,
             )[..., 0]
@@ -513,12 +516,11 @@ class LINN(nn.Module):
         return out
 
     @staticmethod
-    def _cosines(x: Tensor, targets: Tensor) -> Tensor:
-        """``cos(x, target)`` for the targets ``[n, d]`` at once, ``[..., n]``, one fp32 matmul."""
+    def _cosines(x: Tensor, units: Tensor) -> Tensor:
+        """``cos(x, u)`` for unit vectors ``units`` ``[n, d]`` at once, ``[..., n]``, in fp32."""
         with torch.autocast(x.device.type, enabled=False):
             x = x.to(torch.promote_types(x.dtype, torch.float32))
-            units = unit_vectors(targets).to(x.dtype)
-            return (x @ units.t()) / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+            return (x @ units.to(x.dtype).t()) / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
     def _mismatched(self, v_next: Tensor, negatives: int) -> Tensor:
         """``negatives`` random derangements of the next states over all (batch, time) positions."""

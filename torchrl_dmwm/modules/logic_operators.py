@@ -225,8 +225,8 @@ class BinaryOperator(nn.Module):
             z = torch.cat([x, y], dim=-1).view(-1, 2 * d)
         else:  # [x; y] or [y; x] per entry: one gather from the stacked pairs (where is slower)
             pairs = torch.stack([x, y], -2).view(-1, d)
-            first = 2 * torch.arange(pairs.shape[0] // 2, device=x.device) + swap.reshape(-1)
-            rows = torch.stack([first, first + 1 - 2 * swap.reshape(-1)], -1).view(-1)
+            rows = torch.arange(pairs.shape[0], device=x.device).view(-1, 2)
+            rows = (rows + swap.reshape(-1, 1) * rows.new_tensor([1, -1])).view(-1)
             z = _PermuteRows.apply(pairs, rows, rows).view(-1, 2 * d)
         pre = self.mlp[0](z)
         if isinstance(self.cross, LowRankCross):  # U a, V b as one GEMM: [U 0; 0 V] [a; b]
