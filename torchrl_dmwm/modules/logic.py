@@ -421,21 +421,24 @@ class LINN(nn.Module):
         steps, depth = c.shape[-2], self.depth
         v_next = v[..., 1:, :]
         units = unit_vectors(torch.stack([self.true_vector, self.false_vector]))
-        blocks, not_xs, cosines = [], [], []
+        # IMPLY once per distinct (depth, t), weighted by its multiplicity: block j right after
+        # the AND that makes it (still in cache), against the next states at t >= j (the same
+        # shape, nothing gathered); the bilinear cross in one call over all blocks with the next
+        # states gathered, so that K·y is computed once per next state
+        per_block = self.sum_depths and self.cross_type != "bilinear"
+        blocks, implies, cosines = [], [], []
         for block in self._iter_blocks(c, depth):
-            if self.sum_depths:  # IMPLY once per distinct (depth, t), weighted by multiplicity:
-                # block j right after the AND that makes it (still in cache), against the next
-                # states at t >= j (the same shape, so nothing is gathered)
-                not_xs.append(self.logic_not(block))
-                y = v_next[..., len(blocks) :, :]
-                cosines.append(self._cosines(self.or_op(not_xs[-1], y), units))
+            if per_block:
+                implies.append((self.logic_not(block), len(blocks), None))
+                cosines.append(self._imply_cosines(*implies[-1], v_next, units))
             blocks.append(block)
         layout = _Layout(steps, len(blocks), depth, c.device)
         packed = torch.cat(blocks, -2)  # every distinct conjunction once, [..., P, d]
         weights = layout.weights if self.sum_depths else None
-        if not self.sum_depths:
-            not_xs = [self.logic_not(self._deepest(blocks))]
-            cosines = [self._cosines(self.or_op(not_xs[0], v_next), units)]
+        if not per_block:
+            x, index = (packed, layout.time) if self.sum_depths else (self._deepest(blocks), None)
+            implies = [(self.logic_not(x), 0, index)]
+            cosines = [self._imply_cosines(*implies[0], v_next, units)]
         cos_t, cos_f = torch.cat(cosines, -2).unbind(-1)
         s_t = torch.sigmoid(self.kappa * cos_t)
         per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
@@ -443,12 +446,8 @@ class LINN(nn.Module):
         negative_term = None
         if negatives > 0 and v_next[..., 0].numel() >= 2:
             wrong = self._mismatched(v_next, negatives)  # [negatives, ..., T-1, d]
-            cos_neg = torch.cat(  # not_xs[j] pairs with the next states at t >= j
-                [
-                    self._cosines(self.or_op(not_x, wrong[..., j:, :]), units[:1])
-                    for j, not_x in enumerate(not_xs)
-                ],
-                -2,
+            cos_neg = torch.cat(
+                [self._imply_cosines(*imply, wrong, units[:1]) for imply in implies], -2
             )[..., 0]
             logsig = nn.functional.logsigmoid
             bce = -logsig(self.kappa * cos_t) - logsig(-self.kappa * cos_neg).mean(0)
@@ -514,6 +513,10 @@ class LINN(nn.Module):
         per_depth = self._repeat_last(layout.per_depth(per_entry_all), self.depth + 1)
         out.update({f"logic_depth_{k}": per_depth[k] for k in range(self.depth + 1)})
         return out
+
+    def _imply_cosines(self, not_x, start: int, index, y: Tensor, units: Tensor) -> Tensor:
+        """``cos(OR(not_x, y[..., start:, :] gathered at index), u)`` (Eq. 7, 10)."""
+        return self._cosines(self.or_op(not_x, y[..., start:, :], index), units)
 
     @staticmethod
     def _cosines(x: Tensor, units: Tensor) -> Tensor:
