@@ -60,7 +60,8 @@ def check_run_dir(run_dir: Path, algo: str):
     for tensor in ckpt["agent"]["state_dict"].values():
         assert torch.isfinite(tensor).all()
     scalars = run_dir / "logs" / "scalars"
-    for name in ["train/loss_model_reco", "train/loss_logic", "eval/return"]:
+    # train/actor_entropy: the cpu preset's entropy bonus (actor_critic.entropy_weight)
+    for name in ["train/loss_model_reco", "train/loss_logic", "train/actor_entropy", "eval/return"]:
         lines = (scalars / f"{name}.csv").read_text().strip().splitlines()
         assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
     assert (run_dir / "eval_return.png").stat().st_size > 0

@@ -13,6 +13,14 @@ eval_every: 5
 eval_episodes: 3
 checkpoint_every: 10
 consistency_horizons: [10, 30, 50, 100]
+world_model:
+  # Not the paper's 3: with 5-dim state observations the KL sits at ~2.3 nats, under the clamp,
+  # so the prior got no gradient and open-loop predictions drifted (docs/results/README.md).
+  free_nats: 0.3
+actor_critic:
+  # Not in the paper (DreamerV2/V3): keeps the tanh actor off its bounds, where it had no
+  # gradient left (benchmarks/imagined_vs_real.py).
+  entropy_weight: 1.0
 linn:
   depth: 10
 feedback:
