@@ -46,8 +46,8 @@ class LINN(nn.Module):
             Conv2D over the Kronecker product, d³ weights) or ``"none"``. Measured with
             ``benchmarks/bench_linn.py --quality`` (synthetic system, negatives 2, d 64, depth 3,
             3 seeds): AUC lowrank 0.92, bilinear 0.94, none 0.91; loss cost at B 50 × T 64 ×
-            depth 30: lowrank about 1.2x ``"none"``, bilinear about 5x lowrank (its chain fold
-            pays d³ per vector).
+            depth 30: lowrank about 1.0-1.05x ``"none"``, bilinear about 7x lowrank (its chain
+            fold pays d³ per vector).
         cross_rank: rank of the ``"lowrank"`` cross term.
         kappa: sharpness of ``Sim`` (scores in ``[sigmoid(-kappa), sigmoid(kappa)]``).
         negatives: number of mismatched next states per step that must be implied false (BCE as
