@@ -1,7 +1,7 @@
 """Typed configuration of ``dreamer_dmwm.py`` (Hydra structured configs).
 
 The defaults here are the paper's (Table 3); the presets in ``config/preset/`` switch many values
-at once: ``cpu`` (the default, a state-based run that finishes in about half an hour on 2 CPU
+at once: ``cpu`` (the default, a state-based run of 40-65 minutes on 2 CPU
 cores) and ``paper`` (pixels, Table 3). Every field can be overridden from the command line,
 e.g. ``python examples/dreamer_dmwm.py env=walker-walk algo=dreamer linn.depth=10``.
 """
