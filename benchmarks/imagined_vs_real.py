@@ -32,40 +32,41 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
+from torch import nn  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from torchrl_dmwm import DMWMAgent, make_env, make_policy  # noqa: E402
-from torchrl_dmwm.evaluation.metrics import filter_posterior  # noqa: E402
+from torchrl_dmwm.evaluation.metrics import filter_posterior, imagine  # noqa: E402
 
 CONSTANTS = (-1.0, -0.5, 0.0, 0.5, 1.0)
 
 
-def action_fn(name, agent: DMWMAgent, action_dim: int):
-    """``(state, belief) -> action`` of one scored policy."""
-    if name == "actor":
+class FixedPolicy(nn.Module):
+    """Uniform random or constant actions, as a TensorDict actor for :func:`imagine`."""
 
-        def act(state, belief):
-            td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
-            return agent.actor(td).get("action")
+    def __init__(self, name: str | float, action_dim: int):
+        super().__init__()
+        self.name, self.action_dim = name, action_dim
 
-        return act
-    if name == "random":
-        return lambda state, belief: torch.rand(*state.shape[:-1], action_dim) * 2 - 1
-    return lambda state, belief: torch.full((*state.shape[:-1], action_dim), float(name))
+    def forward(self, tensordict: TensorDict) -> TensorDict:
+        shape = (*tensordict.batch_size, self.action_dim)
+        if self.name == "random":
+            return tensordict.set("action", torch.rand(shape) * 2 - 1)
+        return tensordict.set("action", torch.full(shape, float(self.name)))
 
 
 @torch.no_grad()
-def imagined_score(agent, act, state, belief, horizon: int, gamma: float) -> tuple[float, ...]:
+def imagined_score(agent, policy, state, belief, horizon: int, gamma: float) -> tuple[float, ...]:
     """Mean discounted imagined reward, bootstrap value and their sum over the starts."""
-    world_model, rewards, discount = agent.world_model, 0.0, 1.0
-    for _ in range(horizon):
-        mean, _, _, belief = world_model.prior(state, belief, act(state, belief))
-        state = mean
-        rewards = rewards + discount * world_model.reward_net(state, belief).squeeze(-1)
-        discount *= gamma
-    td = TensorDict({"state": state, "belief": belief}, state.shape[:-1])
-    value = agent.value(td).get("state_value").squeeze(-1)
-    return rewards.mean().item(), value.mean().item(), (rewards + discount * value).mean().item()
+    world_model = agent.world_model
+    features, _ = imagine(world_model, policy, state, belief, horizon, sample=False)
+    beliefs, states = features[:, 1:].split([world_model.belief_dim, world_model.state_dim], -1)
+    discounts = gamma ** torch.arange(horizon, dtype=features.dtype)
+    rewards = (world_model.reward_net(states, beliefs).squeeze(-1) * discounts).sum(-1)
+    last = TensorDict({"state": states[:, -1], "belief": beliefs[:, -1]}, [len(states)])
+    value = agent.value(last).get("state_value").squeeze(-1)
+    total = rewards + gamma**horizon * value
+    return rewards.mean().item(), value.mean().item(), total.mean().item()
 
 
 @torch.no_grad()
@@ -119,9 +120,9 @@ def main() -> None:
     print("|---|---|---|---|---|")
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for name in ("actor", "random", *CONSTANTS):
-            act = action_fn(name, agent, action_dim)
+            policy = agent.actor if name == "actor" else FixedPolicy(name, action_dim)
             rewards, value, total = imagined_score(
-                agent, act, state, belief, args.horizon, args.gamma
+                agent, policy, state, belief, args.horizon, args.gamma
             )
             real = real_return(env_factory(), agent, name, steps)
             print(f"| {name} | {real:.1f} | {rewards:.2f} | {value:.2f} | {total:.2f} |")

@@ -48,6 +48,15 @@ def run(args, cwd):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def run_failing(args, cwd) -> str:
+    """Runs the script expecting it to refuse ``args``; returns its stderr."""
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), *args], cwd=cwd, capture_output=True, text=True, timeout=240
+    )
+    assert out.returncode != 0
+    return out.stderr
+
+
 def check_run_dir(run_dir: Path, algo: str):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["algo"] == algo
@@ -114,15 +123,8 @@ def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
 
 
 def test_unknown_algo_is_refused(tmp_path):
-    out = subprocess.run(
-        [sys.executable, str(SCRIPT), "algo=ppo", f"hydra.run.dir={tmp_path / 'run'}", *TINY],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert out.returncode != 0
-    assert "algo must be one of dmwm_ac, dreamer, dmwm_gd, got 'ppo'" in out.stderr
+    stderr = run_failing(["algo=ppo", f"hydra.run.dir={tmp_path / 'run'}", *TINY], tmp_path)
+    assert "algo must be one of dmwm_ac, dreamer, dmwm_gd, got 'ppo'" in stderr
 
 
 @pytest.mark.pixels
@@ -140,11 +142,5 @@ def test_pixel_smoke_run(tmp_path):
 
 
 def test_video_needs_pixels(tmp_path):
-    out = subprocess.run(
-        [sys.executable, str(SCRIPT), "video=true", f"hydra.run.dir={tmp_path / 'run'}", *TINY],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=240,
-    )
-    assert out.returncode != 0 and "video=true needs obs=pixels" in out.stderr
+    stderr = run_failing(["video=true", f"hydra.run.dir={tmp_path / 'run'}", *TINY], tmp_path)
+    assert "video=true needs obs=pixels" in stderr
