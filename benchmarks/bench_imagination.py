@@ -11,10 +11,7 @@ state 30, hidden 200, actor 4×200, value 3×200; LINN at its default sizes, dep
 - ``dmwm``: :class:`~torchrl_dmwm.envs.DMWMImaginationEnv` with :func:`make_actor` /
   :func:`make_value`;
 - ``dmwm+logic``: the same env with :class:`~torchrl_dmwm.envs.LogicConsistency` appended
-  (consistency at every imagined step, no reward shaping; LINN in fp32 under autocast, the
-  transform's default);
-- ``logic-bf16`` (bf16 only): the transform with ``autocast=True``, LINN under the autocast too,
-  for comparison,
+  (consistency at every imagined step, no reward shaping),
 
 each in fp32 and under ``torch.autocast("cpu", torch.bfloat16)`` (forward passes; backward and
 optimiser steps outside), with the ratio to TorchRL fp32. Targets: the transform adds at most
@@ -75,7 +72,7 @@ except ImportError:  # run as ``python benchmarks/bench_imagination.py``
 
 __all__ = ["add_arguments", "run", "format_table", "main"]
 
-VARIANTS = ("torchrl", "dmwm", "dmwm+logic", "logic-bf16")
+VARIANTS = ("torchrl", "dmwm", "dmwm+logic")
 PHASES = ("rollout", "actor_backward", "value", "optim")
 
 
@@ -124,12 +121,12 @@ def _torchrl(args) -> _Setup:
     )
 
 
-def _dmwm(args, logic: bool, logic_autocast: bool = False) -> _Setup:
+def _dmwm(args, logic: bool) -> _Setup:
     world_model = DMWMWorldModel((5,), args.action_dim)  # paper sizes; only prior + reward run
     env = DMWMImaginationEnv(world_model)
     if logic:
         linn = LINN(world_model.feature_dim, args.action_dim, depth=args.depth)
-        env = TransformedEnv(env, LogicConsistency(linn, autocast=logic_autocast))
+        env = TransformedEnv(env, LogicConsistency(linn))
     actor = make_actor(Bounded(-1.0, 1.0, (args.action_dim,)))
     value = make_value()
     actor_loss = DreamerActorLoss(actor, value, env, imagination_horizon=args.horizon)
@@ -202,10 +199,8 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
         "torchrl": lambda: _torchrl(args),
         "dmwm": lambda: _dmwm(args, logic=False),
         "dmwm+logic": lambda: _dmwm(args, logic=True),
-        "logic-bf16": lambda: _dmwm(args, logic=True, logic_autocast=True),
     }
     cases = [(v, d) for v in args.variants for d in args.dtypes]
-    cases = [case for case in cases if case != ("logic-bf16", "fp32")]  # same as dmwm+logic
     setups = {variant: builders[variant]() for variant in args.variants}
     timer = time.process_time if args.clock == "cpu" else time.perf_counter
     for variant, dtype in cases:  # warm-up (allocator, lazy caches)
@@ -232,10 +227,9 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
         m = medians[(variant, dtype)]
         ratio = paired((variant, dtype), ("torchrl", "fp32"))
         ratio_dmwm, target, ok = None, None, None
-        if variant.startswith(("dmwm+", "logic-")) and ("dmwm", dtype) in samples:
+        if variant == "dmwm+logic" and ("dmwm", dtype) in samples:
             ratio_dmwm = paired((variant, dtype), ("dmwm", dtype))
-            if variant == "dmwm+logic":
-                target, ok = "<= 1.10x dmwm", ratio_dmwm <= 1.10
+            target, ok = "<= 1.10x dmwm", ratio_dmwm <= 1.10
         elif variant == "dmwm" and dtype == "bf16" and ratio is not None:
             target, ok = ">= 1.5x faster than torchrl fp32", ratio <= 1 / 1.5
         rows.append(

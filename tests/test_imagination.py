@@ -213,27 +213,21 @@ def test_chain_paths_match_batch_consistency(cross, fused, expect_fused):
     )
 
 
-@pytest.mark.parametrize("autocast", [False, True])
-def test_bf16_autocast_keeps_the_fused_chain(autocast):
+def test_bf16_autocast_keeps_the_fused_chain():
     wm = make_world_model()
     linn = make_linn(wm).requires_grad_(False)  # as under DreamerActorLoss's hold_out_net
-    transform = LogicConsistency(linn, autocast=autocast)
+    transform = LogicConsistency(linn)
     env = TransformedEnv(DMWMImaginationEnv(wm), transform)
     actor, _ = make_actor_value()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no fall-back warning
         with torch.autocast("cpu", torch.bfloat16):
             data = rollout(env, actor, make_starts(5), 6)
-            expected_bf16 = batch_consistency(linn, data)
-    expected_fp32 = batch_consistency(linn, data)  # the same bf16 trajectory, scored in fp32
+            expected = batch_consistency(linn, data)
     assert transform.fused
     consistency = data["next", "logic", "consistency"]
     assert consistency.dtype == torch.float32 and data["next", "reward"].dtype == torch.float32
-    if autocast:  # LINN in bf16: close to the batch scores under the same autocast
-        torch.testing.assert_close(consistency[..., 0], expected_bf16, atol=2e-2, rtol=0)
-    else:  # default: autocast off inside the transform, the fp32 scores of the trajectory
-        torch.testing.assert_close(consistency[..., 0], expected_fp32, atol=1e-5, rtol=0)
-        assert (expected_fp32 - expected_bf16).abs().max() > 1e-5  # the two really differ
+    torch.testing.assert_close(consistency[..., 0], expected, atol=2e-2, rtol=0)
 
 
 def test_window_survives_switching_gradient_mode_mid_rollout():

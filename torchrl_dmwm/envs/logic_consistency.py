@@ -20,7 +20,6 @@ at and hold the belief the transform last emitted, else it raises instead of mix
 
 from __future__ import annotations
 
-import contextlib
 import math
 import warnings
 
@@ -171,12 +170,6 @@ class LogicConsistency(Transform):
     compositions, stacks it at each step (a copy of ``α + 1`` vectors per sample) and uses
     ``chain_last``.
 
-    Precision: under ``torch.autocast`` the scores are computed in LINN's own dtype (float32),
-    with autocast off inside the transform, unless ``autocast=True``. LINN's narrow GEMMs
-    (64-200 wide) and the chain's per-depth element-wise ops gain little from bf16 and pay for
-    the casts, so the fp32 scores are both exact and cheaper there
-    (``benchmarks/bench_imagination.py``).
-
     Use on a ``TransformedEnv`` of :class:`~torchrl_dmwm.envs.DMWMImaginationEnv`; start each
     rollout from ``env.reset(starts)`` (as ``DreamerActorLoss`` does) and do not interleave
     rollouts of one env. Partial resets are not supported (imagination never resets). Outside
@@ -191,7 +184,6 @@ class LogicConsistency(Transform):
         reward_shaping: ``λ`` of the shaped reward ``r + λ ln C``; ``0`` disables it.
         reward_key: the reward entry that shaping modifies.
         fused: use the fused chain recursion where LINN's operators allow it.
-        autocast: let an enclosing ``torch.autocast`` run LINN in its lower precision.
 
     Examples:
         >>> import torch
@@ -218,7 +210,6 @@ class LogicConsistency(Transform):
         reward_shaping: float = 0.0,
         reward_key="reward",
         fused: bool = True,
-        autocast: bool = False,
     ):
         if not isinstance(linn, LINN):
             raise TypeError(f"LogicConsistency needs a LINN, got {type(linn).__name__}.")
@@ -231,7 +222,6 @@ class LogicConsistency(Transform):
         self.reward_shaping = float(reward_shaping)
         self.reward_key = reward_key
         self.fused = fused and _FusedChain.supports(linn)
-        self.autocast = autocast
         self._clear()
 
     # ------------------------------------------------------------------ window state
@@ -366,18 +356,12 @@ class LogicConsistency(Transform):
             return x.reshape(-1, x.shape[-1])
 
         state = self._get(tensordict, "state")
+        action = self._get(tensordict, "action").to(state.dtype)
+        next_features = flat(torch.cat([next_belief, self._get(next_tensordict, "state")], -1))
         if not self._resume(tensordict.get(STEP_KEY, None), belief, batch):
             self._clear()
-        dtype = state.dtype if self.autocast else linn.true_vector.dtype
-        action = self._get(tensordict, "action")
-        belief, state, action = belief.to(dtype), state.to(dtype), action.to(dtype)
-        next_state = self._get(next_tensordict, "state")
-        next_features = flat(torch.cat([next_belief, next_state], -1).to(dtype))
         grad = self.reward_shaping > 0 and torch.is_grad_enabled()
-        precision = contextlib.nullcontext()
-        if not self.autocast:
-            precision = torch.autocast(state.device.type, enabled=False)
-        with torch.set_grad_enabled(grad), linn.deterministic_order(), precision:
+        with torch.set_grad_enabled(grad), linn.deterministic_order():
             if self._count > 0:  # E_s(f_t) was computed as E_s(f_{t+1}) at the previous step
                 v = self._v_next
             else:
