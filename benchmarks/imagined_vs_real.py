@@ -16,7 +16,15 @@ exploration_noise=1.0``, ``v(s_H)`` is 37.8 after constant +1 (the actor's side)
 -1, although rewards are never negative and the real returns of ±1 are equal (75.0 and 74.5);
 constant ±0.5 earns 152 in the real env.
 
+From the start states the actor itself meets (``--starts actor --start-steps 5``: the first 5
+posterior states of one real episode of the deterministic actor) the final cartpole-balance
+dreamer run of the cpu preset (seed 0) rates constant 0 above its own actor (imagined rewards
+53.6 against 44.6 over H 15, with the value flat at 217-219; real returns 773.8 against
+239.3): the model knows the better action near the upright start, the actor has not learned it.
+From random-episode starts (mostly a fallen, spinning pole) the actor scores highest.
+
     python benchmarks/imagined_vs_real.py RUN_DIR [--horizon 15] [--episodes 4]
+    python benchmarks/imagined_vs_real.py RUN_DIR --starts actor --start-steps 5
 """
 
 from __future__ import annotations
@@ -84,6 +92,15 @@ def real_return(env, agent, policy_name, steps: int) -> float:
     return episode["next", "reward"].sum().item()
 
 
+@torch.no_grad()
+def actor_episode(env, agent, steps: int) -> TensorDict:
+    """One real episode of the deterministic actor (its observations and actions only)."""
+    policy = make_policy(agent.world_model, agent.actor, env.action_spec, exploration_noise=0)
+    env = env.append_transform(policy.make_tensordict_primer())
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(steps, policy).exclude("state", "belief", ("next", "belief"))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path)
@@ -91,6 +108,15 @@ def main() -> None:
     parser.add_argument("--gamma", type=float, default=0.99)
     parser.add_argument("--episodes", type=int, default=4, help="random episodes for the starts")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument(
+        "--starts",
+        choices=("random", "actor"),
+        default="random",
+        help="starts from random-action episodes or from one episode of the actor",
+    )
+    parser.add_argument(
+        "--start-steps", type=int, default=None, help="use only each episode's first N steps"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -108,10 +134,13 @@ def main() -> None:
             seed=args.seed,
         )
 
-    env = env_factory()
     steps = 10_000  # the env's own limit ends the episode
-    episodes = torch.stack([env.rollout(steps) for _ in range(args.episodes)])
-    posterior = filter_posterior(agent.world_model, episodes)
+    env = env_factory()
+    if args.starts == "actor":
+        episodes = actor_episode(env, agent, steps)[None]
+    else:
+        episodes = torch.stack([env.rollout(steps) for _ in range(args.episodes)])
+    posterior = filter_posterior(agent.world_model, episodes)[..., : args.start_steps]
     state = posterior["next", "state"].flatten(0, -2)
     belief = posterior["next", "belief"].flatten(0, -2)
     action_dim = env.action_spec.shape[-1]
