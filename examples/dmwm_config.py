@@ -82,6 +82,9 @@ class ActorCriticConfig:
     # Not in the paper (DreamerV2/V3): -weight * entropy of the actor on imagined states,
     # summed over the horizon like TorchRL's actor loss sums the λ-returns. 0 is the paper's.
     entropy_weight: float = 0.0
+    # tanh_normal (Dreamer-v1, the paper's) or trunc_normal (DreamerV2, bounded scale)
+    distribution: str = "tanh_normal"
+    min_std: float = 0.1  # lower bound of the trunc_normal scale
 
 
 @dataclass

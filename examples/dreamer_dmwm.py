@@ -118,7 +118,12 @@ def build_agent(cfg: DictConfig, env) -> DMWMAgent:
             negatives=cfg.linn.negatives,
             seed=cfg.seed,
         ),
-        actor=dict(depth=cfg.actor_critic.actor_depth, num_cells=cfg.actor_critic.num_cells),
+        actor=dict(
+            depth=cfg.actor_critic.actor_depth,
+            num_cells=cfg.actor_critic.num_cells,
+            distribution=cfg.actor_critic.distribution,
+            min_std=cfg.actor_critic.min_std,
+        ),
         value=dict(depth=cfg.actor_critic.value_depth, num_cells=cfg.actor_critic.num_cells),
     )
 

@@ -45,6 +45,30 @@ def test_shape_and_matches_the_entropy_of_the_tanh_normal():
     torch.testing.assert_close(estimates.mean(0), reference, atol=0.3, rtol=0.02)
 
 
+def test_truncated_normal_entropy_is_exact():
+    torch.manual_seed(0)
+    actor = make_actor(
+        Bounded(-1.0, 1.0, (2,)),
+        state_dim=4,
+        belief_dim=8,
+        num_cells=16,
+        distribution="trunc_normal",
+    )
+    td = imagined(n=4, horizon=3)
+    entropy = imagined_actor_entropy(actor, td)
+    assert entropy.shape == td.batch_size
+    # reference: numerical integral of -p log p of the truncated Normal on [-1, 1], per dim
+    with torch.no_grad():
+        params = actor.module[0](td.clone())
+        x = torch.linspace(-1, 1, 20_001)
+        normal = torch.distributions.Normal(params["loc"][..., None], params["scale"][..., None])
+        mass = normal.cdf(torch.tensor(1.0)) - normal.cdf(torch.tensor(-1.0))
+        density = normal.log_prob(x).exp() / mass
+        integrand = -density * density.clamp_min(1e-30).log()
+        reference = torch.trapezoid(integrand, x).sum(-1)
+    torch.testing.assert_close(entropy.detach(), reference, atol=1e-3, rtol=1e-3)
+
+
 def test_gradient_reaches_only_the_actor():
     actor = small_actor()
     td = imagined(requires_grad=True)

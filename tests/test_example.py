@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from torchrl_dmwm import DMWMAgent
+from torchrl_dmwm.modules.actor_critic import TruncatedNormalParams
+
 SCRIPT = Path(__file__).parent.parent / "examples" / "dreamer_dmwm.py"
 TINY = [
     "seed_episodes=1",
@@ -80,12 +83,18 @@ def check_run_dir(run_dir: Path, algo: str):
 @pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
 def test_state_smoke_run_and_resume(tmp_path, algo):
     run_dir = tmp_path / "run"
-    run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
+    # the baseline run also covers DreamerV2's truncated-Normal actor option
+    actor = ["actor_critic.distribution=trunc_normal"] if algo == "dreamer" else []
+    run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY, *actor], tmp_path)
     summary, ckpt = check_run_dir(run_dir, algo)
     scalars = run_dir / "logs" / "scalars" / "train"
     feedback = (scalars / "loss_feedback_posterior.csv").read_text().splitlines()
     values = [float(line.split(",")[-1]) for line in feedback]
     assert (all(v == 0 for v in values)) == (algo == "dreamer")
+    distribution = ckpt["agent"]["init_kwargs"]["actor"]["distribution"]
+    assert distribution == ("trunc_normal" if algo == "dreamer" else "tanh_normal")
+    rebuilt = DMWMAgent.from_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert isinstance(rebuilt.actor.module[0].module, TruncatedNormalParams) == (algo == "dreamer")
     if algo == "dreamer":
         return
     # resume: one more iteration, counters continue, replay data reattached

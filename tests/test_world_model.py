@@ -3,6 +3,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import RSSMRollout
 
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
@@ -258,6 +259,33 @@ class TestActorCritic:
             from torchrl.data import Unbounded
 
             make_actor(Unbounded((2,)))
+
+    def test_truncated_normal_actor(self):
+        torch.manual_seed(0)
+        spec = Bounded(-1.0, 1.0, (2,))
+        actor = make_actor(
+            spec, state_dim=4, belief_dim=16, num_cells=16, distribution="trunc_normal"
+        )
+        td = TensorDict({"state": torch.randn(9, 4), "belief": torch.randn(9, 16)}, [9])
+        out = actor(td.clone())
+        assert out["action"].shape == (9, 2) and out["action"].abs().max() <= 1
+        # DreamerV2's head: loc = tanh(.), scale = 2 sigmoid(. / 2) + 0.1, ~1.1 at the start
+        assert out["loc"].abs().max() < 1
+        assert ((out["scale"] > 0.1) & (out["scale"] < 2.1)).all()
+        assert (out["scale"] - 1.1).abs().max() < 0.2
+        # the sample is reparameterised: gradients reach every layer
+        loss = actor(td.clone())["action"].square().sum()
+        grads = torch.autograd.grad(loss, list(actor.parameters()))
+        assert all(torch.isfinite(g).all() and g.abs().sum() > 0 for g in grads)
+        # the deterministic action is the truncated Normal's mean
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            deterministic = actor(td.clone())
+        dist = actor.get_dist(td.clone())
+        torch.testing.assert_close(deterministic["action"], dist.mean)
+        with pytest.raises(ValueError, match="distribution"):
+            make_actor(spec, distribution="normal")
+        with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+            make_actor(Bounded(-2.0, 2.0, (2,)), distribution="trunc_normal")
 
 
 @pytest.mark.parametrize("channels_last", [True, False])

@@ -11,27 +11,31 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.modules import ProbabilisticActor
+from torchrl.modules import ProbabilisticActor, TanhNormal
 
 
 def imagined_actor_entropy(actor: ProbabilisticActor, imagined: TensorDictBase) -> torch.Tensor:
-    """One-sample entropy estimate ``-log π(a | s)`` at every imagined state.
+    """Entropy of ``π(· | s)`` at every imagined state: exact where known, else one sample.
 
-    The action is re-sampled with the reparameterisation trick and scored on the pre-tanh
-    value it came from (``TanhNormal.rsample_and_log_prob``), so the estimate and its gradient
-    stay finite when tanh saturates.
+    A distribution with a closed-form entropy (the truncated Normal of
+    ``make_actor(distribution="trunc_normal")``) gives it exactly. The tanh-Normal has none: its
+    action is re-sampled with the reparameterisation trick and scored on the pre-tanh value it
+    came from (``TanhNormal.rsample_and_log_prob``), so the one-sample estimate ``-log π(a | s)``
+    and its gradient stay finite when tanh saturates.
 
     Args:
-        actor: the tanh-Normal actor of :func:`~torchrl_dmwm.modules.make_actor`.
+        actor: an actor of :func:`~torchrl_dmwm.modules.make_actor`.
         imagined: the rollout ``DreamerActorLoss`` returns, ``[..., H]`` with the actor's
             ``in_keys``; gradients reach the actor's parameters only.
 
     Returns:
-        ``-log π`` per imagined step, shape ``imagined.batch_size``.
+        The entropy (estimate) per imagined step, shape ``imagined.batch_size``.
     """
     missing = [key for key in actor.in_keys if key not in imagined.keys(True)]
     if missing:
         raise KeyError(f"imagined_actor_entropy: the rollout lacks the actor's inputs {missing}.")
     dist = actor.get_dist(imagined.select(*actor.in_keys).detach())
-    _, log_prob = dist.rsample_and_log_prob()
-    return -log_prob
+    if isinstance(dist, TanhNormal):
+        _, log_prob = dist.rsample_and_log_prob()
+        return -log_prob
+    return dist.entropy()
