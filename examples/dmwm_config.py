@@ -85,6 +85,9 @@ class ActorCriticConfig:
     # tanh_normal (Dreamer-v1, the paper's) or trunc_normal (DreamerV2, bounded scale)
     distribution: str = "tanh_normal"
     min_std: float = 0.1  # lower bound of the trunc_normal scale
+    # Not in the paper (DreamerV3: 0.3): the value also regresses on the replayed posterior
+    # states towards TD(λ) returns of the real rewards, at this weight per step. 0 is the paper's.
+    replay_value_weight: float = 0.0
 
 
 @dataclass

@@ -57,7 +57,7 @@ from torchrl_dmwm import (  # noqa: E402
 )
 from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
-from torchrl_dmwm.objectives import imagined_actor_entropy  # noqa: E402
+from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
 
 register_configs()
 
@@ -429,14 +429,19 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         grad_norms["actor"] = optimizer_step(loss_actor, actor_optim, agent.actor, cfg.grad_clip)
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             value_td, _ = value_loss(imagined)
-        grad_norms["value"] = optimizer_step(
-            value_td["loss_value"], value_optim, agent.value, cfg.grad_clip
-        )
+            loss_value = value_td["loss_value"]
+            if ac.replay_value_weight > 0:
+                # TorchRL's imagined value loss sums its H steps: weigh the replay states alike
+                replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
+                loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
+        grad_norms["value"] = optimizer_step(loss_value, value_optim, agent.value, cfg.grad_clip)
         metrics = {f"train/{k}": v.item() for k, v in losses.items()}
         metrics["train/loss_actor"] = actor_td["loss_actor"].item()
         if ac.entropy_weight > 0:
             metrics["train/actor_entropy"] = entropy.mean().item()
         metrics["train/loss_value"] = value_td["loss_value"].item()
+        if ac.replay_value_weight > 0:
+            metrics["train/loss_value_replay"] = replay.item()
         metrics.update({f"train/grad_norm_{k}": v for k, v in grad_norms.items()})
         return metrics
 

@@ -83,14 +83,20 @@ def check_run_dir(run_dir: Path, algo: str):
 @pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
 def test_state_smoke_run_and_resume(tmp_path, algo):
     run_dir = tmp_path / "run"
-    # the baseline run also covers DreamerV2's truncated-Normal actor option
-    actor = ["actor_critic.distribution=trunc_normal"] if algo == "dreamer" else []
+    # the baseline run also covers the DreamerV2/V3 options: truncated-Normal actor, replay value
+    actor = ["actor_critic.distribution=trunc_normal", "actor_critic.replay_value_weight=0.3"]
+    actor = actor if algo == "dreamer" else []
     run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY, *actor], tmp_path)
     summary, ckpt = check_run_dir(run_dir, algo)
     scalars = run_dir / "logs" / "scalars" / "train"
     feedback = (scalars / "loss_feedback_posterior.csv").read_text().splitlines()
     values = [float(line.split(",")[-1]) for line in feedback]
     assert (all(v == 0 for v in values)) == (algo == "dreamer")
+    replay_value = scalars / "loss_value_replay.csv"
+    assert replay_value.is_file() == (algo == "dreamer")
+    if algo == "dreamer":
+        lines = replay_value.read_text().strip().splitlines()
+        assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
     distribution = ckpt["agent"]["init_kwargs"]["actor"]["distribution"]
     assert distribution == ("trunc_normal" if algo == "dreamer" else "tanh_normal")
     rebuilt = DMWMAgent.from_checkpoint(run_dir / "checkpoints" / "last.pt")

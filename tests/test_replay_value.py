@@ -1,0 +1,85 @@
+"""replay_value_loss: the value regressed on replayed posterior states (DreamerV3's replay loss)."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_dmwm.modules.actor_critic import make_value
+from torchrl_dmwm.objectives import replay_value_loss
+
+
+def replay_batch(batch=3, length=6, terminated_at=None, generator=None):
+    gen = generator or torch.Generator().manual_seed(0)
+    done = torch.zeros(batch, length, 1, dtype=torch.bool)
+    terminated = done.clone()
+    if terminated_at is not None:
+        done[:, terminated_at] = terminated[:, terminated_at] = True
+    return TensorDict(
+        {
+            "next": {
+                "state": torch.randn(batch, length, 4, generator=gen),
+                "belief": torch.randn(batch, length, 16, generator=gen),
+                "reward": torch.rand(batch, length, 1, generator=gen),
+                "done": done,
+                "terminated": terminated,
+            }
+        },
+        [batch, length],
+    )
+
+
+def reference_loss(value, batch, gamma, lmbda):
+    """Per-t loop: R_t = r_{t+1} + γ (1 - term_{t+1}) ((1 - λ) v_{t+1} + λ R_{t+1})."""
+    nxt = batch["next"]
+    with torch.no_grad():
+        v = value(nxt.select("state", "belief").clone())["state_value"]
+    reward, term = nxt["reward"], nxt["terminated"].float()
+    length = batch.shape[-1]
+    targets = [None] * (length - 1)
+    following = v[:, -1]  # R_{L-1} := v_{L-1}
+    for t in range(length - 2, -1, -1):
+        targets[t] = reward[:, t + 1] + gamma * (1 - term[:, t + 1]) * (
+            (1 - lmbda) * v[:, t + 1] + lmbda * following
+        )
+        following = targets[t]
+    target = torch.stack(targets, 1)
+    values = value(nxt.select("state", "belief").clone())["state_value"]
+    return (values[:, :-1] - target).square().mean()
+
+
+@pytest.mark.parametrize("terminated_at", [None, 3])
+@pytest.mark.parametrize("lmbda", [0.0, 0.95, 1.0])
+def test_matches_a_per_step_reference(terminated_at, lmbda):
+    torch.manual_seed(0)
+    value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+    batch = replay_batch(terminated_at=terminated_at)
+    got = replay_value_loss(value, batch, gamma=0.9, lmbda=lmbda)
+    expected = reference_loss(value, batch, gamma=0.9, lmbda=lmbda)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_gradient_reaches_the_value_only_and_fits_the_returns():
+    torch.manual_seed(0)
+    value = make_value(state_dim=4, belief_dim=16, num_cells=32)
+    batch = replay_batch(batch=8, length=10)
+    batch["next", "state"].requires_grad_(True)
+    loss = replay_value_loss(value, batch, gamma=0.9, lmbda=0.95)
+    loss.backward()
+    assert batch["next", "state"].grad is None  # the states are held out
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in value.parameters())
+    optim = torch.optim.Adam(value.parameters(), lr=3e-3)
+    before = loss.item()
+    for _ in range(200):
+        optim.zero_grad()
+        loss = replay_value_loss(value, batch, gamma=0.9, lmbda=0.95)
+        loss.backward()
+        optim.step()
+    assert loss.item() < 0.1 * before, (before, loss.item())
+
+
+def test_bad_batches_are_named():
+    value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+    with pytest.raises(KeyError, match="reward"):
+        replay_value_loss(value, replay_batch().exclude(("next", "reward")), gamma=0.9, lmbda=0.9)
+    with pytest.raises(ValueError, match="L >= 2"):
+        replay_value_loss(value, replay_batch(length=1), gamma=0.9, lmbda=0.9)

@@ -1,0 +1,70 @@
+"""Value regression on replayed posterior states: DreamerV3's replay critic loss.
+
+Not in the DMWM paper (Appendix B.1 trains the value on imagined states only). A value trained
+only on the actor's own imagined states is arbitrary off that distribution, and Dreamer-v1's
+actor, whose gradient runs through ``v(s_H)``, then keeps to the states it already visits: on the
+cpu preset the value after ten episodes was 21.6 after constant -1 (the actor's side) and -2.6
+after +1, although the real returns of the two are equal (``benchmarks/imagined_vs_real.py``).
+Regressing the value also on the replayed posterior states, towards TD(λ) returns of the real
+rewards, covers every state the replay holds (random seed episodes included), as DreamerV3 does.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.objectives.value.functional import td_lambda_return_estimate
+
+
+def replay_value_loss(
+    value: nn.Module,
+    batch: TensorDictBase,
+    *,
+    gamma: float,
+    lmbda: float,
+    value_key="state_value",
+) -> torch.Tensor:
+    """Mean squared error of ``v`` on replayed posterior states against their TD(λ) returns.
+
+    The states are the posteriors ``DMWMLoss`` writes to ``("next", "state" | "belief")`` of a
+    ``[B, L]`` replay batch (``s_t`` after observation ``o_{t+1}``); the target of ``v(s_t)`` for
+    ``t < L - 1`` is the λ-return of the real rewards ``("next", "reward")`` of the steps that
+    follow, bootstrapped with ``v`` (held out of the gradient) and cut at terminations
+    (TorchRL's ``td_lambda_return_estimate``).
+
+    Args:
+        value: the value network (a TensorDict module writing ``value_key``).
+        batch: the replay batch ``[B, L]`` after the world-model loss.
+        gamma: discount.
+        lmbda: λ of the returns.
+        value_key: the entry ``value`` writes.
+
+    Returns:
+        The loss, a scalar, averaged over ``B × (L − 1)`` states.
+    """
+    if batch.ndim < 1 or batch.shape[-1] < 2:
+        raise ValueError(
+            f"replay_value_loss needs a [..., L] replay batch with L >= 2, got {batch.shape}."
+        )
+    nxt = batch.get("next")
+    missing = [k for k in ("state", "belief", "reward", "done") if k not in nxt.keys()]
+    if missing:
+        raise KeyError(
+            f"replay_value_loss: the batch has no ('next', {missing[0]!r}) entry; run the "
+            "world-model loss on it first (it writes the posterior states)."
+        )
+    states = nxt.select(*value.in_keys).detach()
+    values = value(states).get(value_key)
+    reward, done = nxt.get("reward"), nxt.get("done")
+    terminated = nxt.get("terminated", done)
+    with torch.no_grad():
+        target = td_lambda_return_estimate(
+            gamma,
+            lmbda,
+            values[..., 1:, :].float(),
+            reward[..., 1:, :].float(),
+            done[..., 1:, :],
+            terminated[..., 1:, :],
+        )
+    return (values[..., :-1, :].float() - target).square().mean()
