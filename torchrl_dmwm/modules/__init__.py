@@ -1,6 +1,6 @@
 """Networks: RSSM-S1 world model, LINN-S2, actor / value, and the acting policy."""
 
-from torchrl_dmwm.modules.actor_critic import make_actor, make_value
+from torchrl_dmwm.modules.actor_critic import TruncatedNormalParams, make_actor, make_value
 from torchrl_dmwm.modules.logic import LINN
 from torchrl_dmwm.modules.observation import (
     PixelDecoder,
@@ -22,6 +22,7 @@ __all__ = [
     "PixelEncoder",
     "RSSMPosteriorRollout",
     "RSSMPriorStep",
+    "TruncatedNormalParams",
     "VectorDecoder",
     "VectorEncoder",
     "make_actor",
