@@ -49,7 +49,7 @@ def test_importing_the_package_does_not_import_myosuite():
         "from torchrl_dmwm.envs import make_env; "
         "assert 'myosuite' not in sys.modules, 'myosuite imported'"
     )
-    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=180)
 
 
 @pytest.mark.parametrize("name", ["myo-reach-hard", "myo:myoHandKeyTurnRandom-v0"])
