@@ -83,20 +83,17 @@ def check_run_dir(run_dir: Path, algo: str):
 @pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
 def test_state_smoke_run_and_resume(tmp_path, algo):
     run_dir = tmp_path / "run"
-    # the baseline run also covers the DreamerV2/V3 options: truncated-Normal actor, replay value
-    actor = ["actor_critic.distribution=trunc_normal", "actor_critic.replay_value_weight=0.3"]
-    actor = actor if algo == "dreamer" else []
+    # the baseline run also covers DreamerV2's truncated-Normal actor option
+    actor = ["actor_critic.distribution=trunc_normal"] if algo == "dreamer" else []
     run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY, *actor], tmp_path)
     summary, ckpt = check_run_dir(run_dir, algo)
     scalars = run_dir / "logs" / "scalars" / "train"
     feedback = (scalars / "loss_feedback_posterior.csv").read_text().splitlines()
     values = [float(line.split(",")[-1]) for line in feedback]
     assert (all(v == 0 for v in values)) == (algo == "dreamer")
-    replay_value = scalars / "loss_value_replay.csv"
-    assert replay_value.is_file() == (algo == "dreamer")
-    if algo == "dreamer":
-        lines = replay_value.read_text().strip().splitlines()
-        assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
+    # the cpu preset's replay value loss (actor_critic.replay_value_weight=0.3)
+    lines = (scalars / "loss_value_replay.csv").read_text().strip().splitlines()
+    assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
     distribution = ckpt["agent"]["init_kwargs"]["actor"]["distribution"]
     assert distribution == ("trunc_normal" if algo == "dreamer" else "tanh_normal")
     rebuilt = DMWMAgent.from_checkpoint(run_dir / "checkpoints" / "last.pt")
@@ -116,10 +113,12 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
 def test_dmwm_gd_smoke_run(tmp_path):
     run_dir = tmp_path / "run"
     planner = ["planner.horizon=3", "planner.candidates=8", "planner.iterations=2"]
-    run(["algo=dmwm_gd", f"hydra.run.dir={run_dir}", *TINY, *planner], tmp_path)
+    paper_value = "actor_critic.replay_value_weight=0"  # the paper's value loss only
+    run(["algo=dmwm_gd", f"hydra.run.dir={run_dir}", *TINY, *planner, paper_value], tmp_path)
     summary, ckpt = check_run_dir(run_dir, "dmwm_gd")
     assert ckpt["config"]["planner"]["candidates"] == 8
     scalars = run_dir / "logs" / "scalars" / "train"
+    assert not (scalars / "loss_value_replay.csv").exists()
     # trained as DMWM-AC: the feedback is on and the actor (used by that feedback) learns
     for name in ("loss_feedback_posterior", "grad_norm_actor"):
         values = [float(line.split(",")[-1]) for line in (scalars / f"{name}.csv").open()]

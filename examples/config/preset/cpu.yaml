@@ -21,6 +21,12 @@ actor_critic:
   # Not in the paper (DreamerV2/V3): keeps the tanh actor off its bounds, where it had no
   # gradient left (benchmarks/imagined_vs_real.py).
   entropy_weight: 1.0
+  # Not in the paper (DreamerV3's replay critic loss) and a faster value (paper: 1e-4): a value
+  # trained on imagined states alone was arbitrary off them and locked the actor in; with both,
+  # seed-0 dreamer ends at 573 (balance) and 500 (swingup) at 50k env steps, against 241 / 216
+  # before (docs/results/README.md).
+  replay_value_weight: 0.3
+  value_lr: 8.0e-4
 linn:
   depth: 10
 feedback:
