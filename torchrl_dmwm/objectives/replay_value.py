@@ -2,9 +2,10 @@
 
 Not in the DMWM paper (Appendix B.1 trains the value on imagined states only). A value trained
 only on the actor's own imagined states is arbitrary off that distribution, and Dreamer-v1's
-actor, whose gradient runs through ``v(s_H)``, then keeps to the states it already visits: on the
-cpu preset the value after ten episodes was 21.6 after constant -1 (the actor's side) and -2.6
-after +1, although the real returns of the two are equal (``benchmarks/imagined_vs_real.py``).
+actor, whose gradient runs through ``v(s_H)``, then keeps to the states it already visits: on
+state cartpole-swingup (cpu preset with the truncated-Normal actor) the value after ten episodes
+was 21.6 after constant -1 (the actor's side) and -2.6 after +1, although the real returns of
+the two are equal (``benchmarks/imagined_vs_real.py``).
 Regressing the value also on the replayed posterior states, towards TD(λ) returns of the real
 rewards, covers every state the replay holds (random seed episodes included), as DreamerV3 does.
 """
