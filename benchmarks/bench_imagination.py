@@ -107,6 +107,21 @@ class _Setup:
     actor_opt: torch.optim.Optimizer
     value_opt: torch.optim.Optimizer
     grad_clip: float = 100.0
+    transform: _TimedLogicConsistency | None = None
+
+
+class _TimedLogicConsistency(LogicConsistency):
+    """``LogicConsistency`` that adds the ``timer`` seconds spent in its steps to ``seconds``."""
+
+    timer = staticmethod(time.perf_counter)
+    seconds = 0.0
+
+    def _step(self, tensordict, next_tensordict):
+        start = self.timer()
+        try:
+            return super()._step(tensordict, next_tensordict)
+        finally:
+            self.seconds += self.timer() - start
 
 
 def _torchrl(args) -> _Setup:
@@ -123,10 +138,11 @@ def _torchrl(args) -> _Setup:
 
 def _dmwm(args, logic: bool) -> _Setup:
     world_model = DMWMWorldModel((5,), args.action_dim)  # paper sizes; only prior + reward run
-    env = DMWMImaginationEnv(world_model)
+    env, transform = DMWMImaginationEnv(world_model), None
     if logic:
         linn = LINN(world_model.feature_dim, args.action_dim, depth=args.depth)
-        env = TransformedEnv(env, LogicConsistency(linn))
+        transform = _TimedLogicConsistency(linn)
+        env = TransformedEnv(env, transform)
     actor = make_actor(Bounded(-1.0, 1.0, (args.action_dim,)))
     value = make_value()
     actor_loss = DreamerActorLoss(actor, value, env, imagination_horizon=args.horizon)
@@ -139,6 +155,7 @@ def _dmwm(args, logic: bool) -> _Setup:
         value,
         torch.optim.Adam(actor.parameters(), lr=1e-4, eps=1e-4),
         torch.optim.Adam(value.parameters(), lr=1e-4, eps=1e-4),
+        transform=transform,
     )
 
 
@@ -149,8 +166,14 @@ def _autocast(dtype: str):
 
 
 def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[str, float]:
-    """One actor + value update; returns the seconds of each phase (by ``timer``)."""
+    """One actor + value update; returns the seconds of each phase (by ``timer``).
+
+    With a ``LogicConsistency`` env, ``"transform"`` is the part of the rollout spent in its
+    steps (already inside ``"rollout"``).
+    """
     times = {}
+    if setup.transform is not None:
+        setup.transform.timer, setup.transform.seconds = timer, 0.0
     clock = timer()
 
     def lap(name):
@@ -177,6 +200,8 @@ def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[
     setup.value_opt.step()
     lap("optim")
     times["total"] = sum(times.values())
+    if setup.transform is not None:
+        times["transform"] = setup.transform.seconds
     return times
 
 
@@ -186,8 +211,10 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
     Each row: ``section`` ("imagination"), ``variant``, ``dtype``, ``median_s`` (seconds per
     update), the phase medians ``rollout_s``, ``actor_backward_s``, ``value_s``, ``optim_s``,
     ``ratio_torchrl`` (against TorchRL fp32), ``ratio_dmwm`` (``dmwm+logic`` against ``dmwm`` of
-    the same dtype), ``target`` and ``ok``. Ratios are medians over the repeats of the ratio
-    within a repeat, which cancels load drifts better than a ratio of medians.
+    the same dtype), ``transform_share`` (``dmwm+logic`` only: median over repeats of the time
+    inside the transform's steps over that update's total), ``target`` and ``ok``. Ratios are
+    medians over the repeats of the ratio within a repeat, which cancels load drifts better than
+    a ratio of medians.
     """
     defaults = add_arguments(argparse.ArgumentParser()).parse_args([])
     args = argparse.Namespace(**{**vars(defaults), **vars(args or argparse.Namespace())})
@@ -225,6 +252,12 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
     rows = []
     for variant, dtype in cases:
         m = medians[(variant, dtype)]
+        runs = samples[(variant, dtype)]
+        share = (
+            statistics.median(r["transform"] / r["total"] for r in runs)
+            if setups[variant].transform is not None
+            else None
+        )
         ratio = paired((variant, dtype), ("torchrl", "fp32"))
         ratio_dmwm, target, ok = None, None, None
         if variant == "dmwm+logic" and ("dmwm", dtype) in samples:
@@ -241,6 +274,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
                 **{f"{phase}_s": m[phase] for phase in PHASES},
                 ratio_torchrl=ratio,
                 ratio_dmwm=ratio_dmwm,
+                transform_share=share,
                 target=target,
                 ok=ok,
                 repeats=args.repeats,
@@ -253,16 +287,18 @@ def format_table(rows: list[dict]) -> str:
     """Renders rows as a fixed-width text table."""
     head = (
         f"{'variant':11s} {'dtype':5s} {'s/update':>9s} {'vs torchrl fp32':>16s} "
-        f"{'vs dmwm':>8s} {'rollout':>8s} {'a.bwd':>7s} {'value':>7s} {'optim':>7s}  target"
+        f"{'vs dmwm':>8s} {'in LC':>6s} {'rollout':>8s} {'a.bwd':>7s} {'value':>7s} "
+        f"{'optim':>7s}  target"
     )
     lines = [head]
     for r in rows:
         ratio = "" if r["ratio_torchrl"] is None else f"{r['ratio_torchrl']:.2f}x"
         vs = "" if r["ratio_dmwm"] is None else f"{r['ratio_dmwm']:.2f}x"
+        share = "" if r["transform_share"] is None else f"{100 * r['transform_share']:.0f} %"
         ok = "" if r["ok"] is None else (" (ok)" if r["ok"] else " (MISSED)")
         lines.append(
             f"{r['variant']:11s} {r['dtype']:5s} {r['median_s']:9.3f} {ratio:>16s} {vs:>8s} "
-            f"{r['rollout_s']:8.3f} {r['actor_backward_s']:7.3f} {r['value_s']:7.3f} "
+            f"{share:>6s} {r['rollout_s']:8.3f} {r['actor_backward_s']:7.3f} {r['value_s']:7.3f} "
             f"{r['optim_s']:7.3f}  {r['target'] or ''}{ok}"
         )
     return "\n".join(lines)
