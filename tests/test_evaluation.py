@@ -301,7 +301,9 @@ def test_imagination_video():
 
 
 # ------------------------------------------------------------------------------ run dirs, report
-def make_run(root, algo, seed, *, horizon=15, depth=DEPTH, checkpoint=True, bonus=0.0):
+def make_run(
+    root, algo, seed, *, horizon=15, depth=DEPTH, checkpoint=True, bonus=0.0, extra_config=None
+):
     """A fake run directory with the training script's layout."""
     run = root / f"{algo}_H{horizon}_a{depth}_s{seed}"
     (run / "checkpoints").mkdir(parents=True)
@@ -312,6 +314,7 @@ def make_run(root, algo, seed, *, horizon=15, depth=DEPTH, checkpoint=True, bonu
         "seed": seed,
         "imagination_horizon": horizon,
         "linn": {"depth": depth, "logic_dim": 8},
+        **(extra_config or {}),
     }
     OmegaConf.save(OmegaConf.create(config), run / "config.yaml")
     history = [
@@ -324,7 +327,7 @@ def make_run(root, algo, seed, *, horizon=15, depth=DEPTH, checkpoint=True, bonu
         for i in range(4)
     ]
     summary = {
-        **{k: v for k, v in config.items() if k != "linn"},
+        **{k: config[k] for k in ("algo", "env", "obs", "seed", "imagination_horizon")},
         "linn_depth": depth,
         "final_return": history[-1]["return_mean"],
         "best_return": history[-1]["return_mean"],
@@ -415,6 +418,23 @@ class TestRuns:
         assert done.returncode == 0, done.stderr
         assert (out2 / "report.md").read_text().count("dmwm_ac") >= 1
         _assert_png(out2 / FIGURES["heatmap"])
+
+    def test_report_notes_config_differences_but_not_bookkeeping(self, tmp_path):
+        resumed = {"resume": "runs/x", "progress": False, "batch_size": 16}
+        runs = [
+            make_run(tmp_path / "a", "dmwm_ac", 0, checkpoint=False, extra_config=resumed),
+            make_run(
+                tmp_path / "a", "dreamer", 0, checkpoint=False, extra_config={"batch_size": 16}
+            ),
+        ]
+        out = tmp_path / "report"
+        assert main([*map(str, runs), "--out", str(out), "--no-eval"]) == 0
+        assert "configs also differ" not in (out / "report.md").read_text()
+        other = make_run(
+            tmp_path / "b", "dreamer", 1, checkpoint=False, extra_config={"batch_size": 50}
+        )
+        assert main([*map(str, runs), str(other), "--out", str(out), "--no-eval"]) == 0
+        assert "the configs also differ in `batch_size`." in (out / "report.md").read_text()
 
     def test_report_sweeps_from_summaries(self, tmp_path):
         runs = [

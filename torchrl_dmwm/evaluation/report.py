@@ -122,9 +122,21 @@ def _flatten(config, prefix: str = "") -> dict:
 
 
 def _other_differences(runs: Sequence[dict]) -> list[str]:
-    """Config keys (flattened) that differ across runs, other than the grouping ones and seed."""
+    """Config keys (flattened) that differ across runs, except grouping, seed and bookkeeping.
+
+    Bookkeeping: ``resume``, ``progress`` and every key naming a directory.
+    """
     flat = [_flatten(r["config"]) for r in runs]
-    ignored = {"algo", "env", "obs", "seed", "imagination_horizon", "linn.depth"}
+    ignored = {
+        "algo",
+        "env",
+        "obs",
+        "seed",
+        "imagination_horizon",
+        "linn.depth",
+        "resume",
+        "progress",
+    }
     keys = sorted(set().union(*flat)) if flat else []
     return [
         k
