@@ -22,6 +22,10 @@ repeat (rotating the order) and every time is a median over the repeats, with th
 the update (rollout = ``DreamerActorLoss`` forward, actor backward, value loss forward +
 backward, optimiser steps) medians too. Ratios are medians of the per-repeat ratios, measured in
 the same run, under the same load.
+The "in LC" column is the direct measure of the transform's cost: the share of each
+``dmwm+logic`` update spent inside ``LogicConsistency``'s steps (median over the repeats). The
+paired ratio of two ~2.5 s updates moves by ±5-10 % between repeats on a shared machine; the
+share does not, and ``share / (1 - share)`` is what the transform adds.
 
 Where the transform's time goes (profiled at 3200 starts, no-grad rollout, fp32, 2 threads):
 about half in the chain (Σ_t min(t, α) = 435 sequential depth steps per rollout, each one
