@@ -23,8 +23,8 @@ actor_critic:
   entropy_weight: 1.0
   # Not in the paper (DreamerV3's replay critic loss) and a faster value (paper: 1e-4): a value
   # trained on imagined states alone was arbitrary off them and locked the actor in; with both,
-  # seed-0 dreamer ends at 573 (balance) and 500 (swingup) at 50k env steps, against 241 / 216
-  # before (docs/results/README.md).
+  # dreamer ends at 554.5 (balance) and 493.9 (swingup) at 50k env steps, mean of seeds 0 and 1,
+  # against 298.2 / 191.3 before (docs/results/README.md).
   replay_value_weight: 0.3
   value_lr: 8.0e-4
 linn:
