@@ -9,6 +9,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss
 
 from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency, decode_imagination
+from torchrl_dmwm.envs.fused_consistency import FusedConsistency
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
 from torchrl_dmwm.modules.logic import LINN
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
@@ -228,6 +229,62 @@ def test_bf16_autocast_keeps_the_fused_chain():
     consistency = data["next", "logic", "consistency"]
     assert consistency.dtype == torch.float32 and data["next", "reward"].dtype == torch.float32
     torch.testing.assert_close(consistency[..., 0], expected, atol=2e-2, rtol=0)
+
+
+def test_fused_scorer_falls_back_to_linn_operators_when_the_check_fails(monkeypatch):
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    monkeypatch.setattr(FusedConsistency, "check", lambda self, linn, seed=0: False)
+    transform = LogicConsistency(linn)
+    assert transform.fused
+    env = TransformedEnv(DMWMImaginationEnv(wm), transform)
+    actor, _ = make_actor_value()
+    with pytest.warns(UserWarning, match="falling back to LINN's operators"):
+        data = rollout(env, actor, make_starts(5), 6)
+    assert not transform.fused
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, data),
+        atol=1e-5,
+        rtol=0,
+    )
+
+
+def test_fused_scorer_check_and_supported_forms():
+    wm = make_world_model()
+    sizes = dict(logic_dim=8, embed_hidden=16, op_hidden=8, depth=DEPTH)
+    for cross in ("lowrank", "none"):
+        linn = LINN(wm.feature_dim, ACTION, cross=cross, **sizes)
+        assert FusedConsistency.supports(linn)
+        assert FusedConsistency(linn).check(linn)
+        for name in ("chain", "act2", "or_out"):  # a wrong fold is caught
+            scorer = FusedConsistency(linn)
+            scorer._fp32[name] = scorer._fp32[name] * 1.5
+            assert not scorer.check(linn), name
+    bilinear = LINN(wm.feature_dim, ACTION, logic_dim=8, embed_hidden=16, cross="bilinear")
+    assert not FusedConsistency.supports(bilinear)
+
+
+def test_window_survives_switching_autocast_mid_rollout():
+    wm = make_world_model()
+    linn = make_linn(wm).eval()
+    env = logic_env(wm, linn)
+    actor, _ = make_actor_value()
+    td, steps = env.reset(make_starts(4)), []
+    for t in range(8):  # the fused window is rebuilt in the new compute dtype at each switch
+        bf16 = torch.autocast("cpu", torch.bfloat16, enabled=t % 3 == 1)
+        with bf16, set_exploration_type(ExplorationType.RANDOM):
+            td = env.step(actor(td))
+        steps.append(td.clone())
+        td = env.step_mdp(td)
+    data = torch.stack(steps, -1)
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, data),
+        atol=2e-2,
+        rtol=0,
+    )
+    assert env.transform.fused and env.transform._scorer is not None
 
 
 def test_window_survives_switching_gradient_mode_mid_rollout():

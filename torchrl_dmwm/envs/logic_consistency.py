@@ -25,125 +25,18 @@ import warnings
 
 import torch
 from tensordict import TensorDictBase
-from torch import Tensor, nn
+from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from torchrl_dmwm.envs.fused_consistency import FusedConsistency
 from torchrl_dmwm.modules.logic import LINN
-from torchrl_dmwm.modules.logic_operators import BinaryOperator, LowRankCross
 
 __all__ = ["LogicConsistency"]
 
 CONSISTENCY_KEY = ("logic", "consistency")
 DEPTH0_KEY = ("logic", "consistency_depth0")
 STEP_KEY = ("logic", "step")
-
-
-class _FusedChain:
-    """``chain_last(window)[-1]`` with one small GEMM per depth instead of a full AND.
-
-    For LINN's AND ``AND(x, y) = W2 relu(W1 [x; y] + b1) + b2 + P((U x) ⊙ (V y))`` (Eq. 4 with
-    the low-rank cross term, or without a cross term), the chain step
-    ``y_k = AND(c_{t-k}, y_{k-1})`` only needs the ``x``-side terms ``W1x c + b1`` and ``U c`` of
-    each composition, which are computed once when it enters the window, and the next step's
-    ``[W1y; V] y_k`` can be taken straight from the hidden state ``s_k = [relu(·), U c ⊙ V y]``
-    through ``G = [W2, P]ᵀ [W1y; V]ᵀ`` (``(h+r)²`` weights). Per depth: one ``addmm`` and two
-    in-place element-wise ops, against about ten kernels for an AND call. The same maths as
-    :meth:`LINN.chain_last` up to floating-point reassociation (checked at every start, with a
-    fall-back to ``chain_last`` if it ever disagrees).
-    """
-
-    def __init__(self, linn: LINN):
-        op, d = linn.and_op, linn.logic_dim
-        first, last = op.mlp[0], op.mlp[2]
-        device = first.weight.device.type
-        with torch.no_grad(), torch.autocast(device, enabled=False):  # exact fp32 products
-            w1 = first.weight.float()
-            w1x, w1y, b1 = w1[:, :d], w1[:, d:], first.bias.float()
-            w2, b2 = last.weight.float(), last.bias.float()
-            if op.cross is None:
-                u = v = w1.new_zeros(0, d)
-                p = w1.new_zeros(d, 0)
-            else:
-                u, v = op.cross.left.weight.float(), op.cross.right.weight.float()
-                p = op.cross.out.weight.float()
-            h, r = w1.shape[0], u.shape[0]
-            w_right = torch.cat([w1y, v])  # y-side of the first layer and of the cross term
-            w_out = torch.cat([w2, p], 1)  # y_k = s_k @ w_out.T + b2
-            g0 = b2 @ w_right.T
-            self.d, self.h, self.r = d, h, r
-            self.w_right_t = w_right.T.contiguous()
-            self.g = (w_out.T @ w_right.T).contiguous()  # s_{k+1} = s_k @ G + g0 + (x-side)
-            self.g0 = g0
-            self.w_out_t, self.b2 = w_out.T.contiguous(), b2
-            # x-side of a composition c: [W1x c + b1 + g0_h, g0_r, U c]
-            self.w_ext_t = torch.cat([w1x, w1x.new_zeros(r, d), u]).T.contiguous()
-            self.b_ext = torch.cat([b1 + g0[:h], g0[h:], b1.new_zeros(r)])
-        self._cast = {}
-
-    @staticmethod
-    def supports(linn: LINN) -> bool:
-        op = linn.and_op
-        mlp = getattr(op, "mlp", None)
-        if not (
-            isinstance(op, BinaryOperator)
-            and isinstance(mlp, nn.Sequential)
-            and len(mlp) == 3
-            and isinstance(mlp[0], nn.Linear)
-            and isinstance(mlp[1], nn.ReLU)
-            and isinstance(mlp[2], nn.Linear)
-            and mlp[0].bias is not None
-            and mlp[2].bias is not None
-        ):
-            return False
-        return op.cross is None or type(op.cross) is LowRankCross
-
-    @property
-    def width(self) -> int:
-        """Size of an extras vector."""
-        return self.h + 2 * self.r
-
-    def _mats(self, dtype):
-        if dtype not in self._cast:
-            names = ("w_right_t", "g", "g0", "w_out_t", "b2", "w_ext_t", "b_ext")
-            self._cast[dtype] = {n: getattr(self, n).to(dtype) for n in names}
-        return self._cast[dtype]
-
-    def extras(self, c: Tensor) -> Tensor:
-        """``[M, d] -> [M, h + 2r]``: what the chain needs of a composition ``c``."""
-        m = self._mats(c.dtype)
-        return torch.addmm(m["b_ext"], c, m["w_ext_t"])
-
-    def deepest(self, window: Tensor) -> Tensor:
-        """``chain_last(c)[-1]`` of a time-major window ``[n, M, d + h + 2r]`` (c, extras)."""
-        d, h, r = self.d, self.h, self.r
-        steps = window.shape[0]
-        newest = window[-1, :, :d]
-        if steps == 1:
-            return newest
-        m = self._mats(newest.dtype)
-        s = None
-        for k in range(1, steps):
-            entry = window[steps - 1 - k, :, d:]
-            bias, left = entry[:, : h + r], entry[:, h + r :]
-            if s is None:  # y_0 = c_t itself: z = [W1y; V] c_t (no g0)
-                s = torch.addmm(bias, newest, m["w_right_t"]).sub_(m["g0"])
-            else:
-                s = torch.addmm(bias, s, m["g"])
-            s[:, :h].relu_()
-            s[:, h:].mul_(left)
-        return torch.addmm(m["b2"], s, m["w_out_t"])
-
-    def check(self, linn: LINN, generator_seed: int = 0) -> bool:
-        """Whether :meth:`deepest` agrees with ``linn.chain_last`` on a random window."""
-        gen = torch.Generator().manual_seed(generator_seed)
-        c = torch.randn(2, linn.depth + 1, self.d, generator=gen, device=self.g.device)
-        with torch.no_grad(), torch.autocast(c.device.type, enabled=False):
-            window = torch.cat([c, self.extras(c.flatten(0, 1)).unflatten(0, (2, -1))], -1)
-            with linn.deterministic_order():
-                expected = linn.chain_last(c)[-1].float()
-            got = self.deepest(window.transpose(0, 1))
-        return bool(torch.allclose(got, expected, rtol=1e-4, atol=1e-4 * expected.abs().max()))
 
 
 class LogicConsistency(Transform):
@@ -157,10 +50,12 @@ class LogicConsistency(Transform):
 
     Scores are computed in LINN's deterministic operator order (DESIGN §2: no random AND / OR
     input swap), so they match ``LINN.consistency`` in eval mode, and without gradients unless
-    ``reward_shaping`` is set. The chain over the window is :meth:`LINN.chain_last`; with
-    ``fused=True`` (default) its deepest entry is computed by an equivalent fused recursion
-    (``_FusedChain``: one small GEMM per depth instead of an AND call) where LINN's AND has the
-    MLP + low-rank (or no) cross form, which is checked against ``chain_last`` at every start.
+    ``reward_shaping`` is set. With ``fused=True`` (default) a no-gradient step is computed by
+    :class:`~torchrl_dmwm.envs.fused_consistency.FusedConsistency`, LINN's operators with their
+    consecutive linear maps folded into one matrix each (one small GEMM per chain depth), where
+    LINN has the MLP + low-rank (or no) cross form; it is checked against
+    :meth:`LINN.consistency` the first time it is built and falls back to LINN's operators
+    (:meth:`LINN.chain_last` over the window) if they disagree.
 
     Reward shaping (NOT in the paper, off by default): with ``reward_shaping=λ > 0`` the step's
     reward becomes ``r + λ ln C(φ^α_t)``. Gradients then flow from the shaped reward through the
@@ -183,7 +78,7 @@ class LogicConsistency(Transform):
         depth0: also write the depth-0 consistency.
         reward_shaping: ``λ`` of the shaped reward ``r + λ ln C``; ``0`` disables it.
         reward_key: the reward entry that shaping modifies.
-        fused: use the fused chain recursion where LINN's operators allow it.
+        fused: use the folded operators where LINN's form allows it.
 
     Examples:
         >>> import torch
@@ -221,51 +116,57 @@ class LogicConsistency(Transform):
         self.depth0 = depth0
         self.reward_shaping = float(reward_shaping)
         self.reward_key = reward_key
-        self.fused = fused and _FusedChain.supports(linn)
+        self.fused = fused and FusedConsistency.supports(linn)
+        self._fused_checked = False
         self._clear()
 
     # ------------------------------------------------------------------ window state
     def _clear(self) -> None:
         self._count = 0  # compositions pushed since the start of the rollout
-        # ring buffer [2W, M, d (+ extras)] (no-grad path) or the last W compositions (gradient)
+        # the window lives in one of three places (the others are None): the folded scorer's
+        # rings (no-grad, fused), a ring buffer [2W, M, d] (no-grad, LINN's operators) or the
+        # last W compositions (gradient)
+        self._scorer: FusedConsistency | None = None  # rebuilt per rollout: LINN may have trained
         self._buffer: Tensor | None = None
         self._history: list[Tensor] | None = None
         self._v_next: Tensor | None = None  # E_s(f_{t+1}) of the last step = v of the next one
         self._last_belief: Tensor | None = None
         self._batch: torch.Size | None = None
-        self._chain: _FusedChain | None = None  # rebuilt per rollout: LINN may have trained
 
     @property
     def _width(self) -> int:
         """Compositions the deepest chain reads: ``α + 1``."""
         return self.linn.depth + 1
 
-    def _fused_chain(self) -> _FusedChain | None:
+    def _new_scorer(self) -> FusedConsistency | None:
+        """A :class:`FusedConsistency` of the current LINN weights (checked on the first build)."""
         if not self.fused:
             return None
-        if self._chain is None:
-            chain = _FusedChain(self.linn)
-            if not chain.check(self.linn):
+        scorer = FusedConsistency(self.linn)
+        if not self._fused_checked:
+            if not scorer.check(self.linn):
                 warnings.warn(
-                    "LogicConsistency: the fused chain disagrees with LINN.chain_last for this "
-                    "LINN; falling back to chain_last.",
-                    stacklevel=3,
+                    "LogicConsistency: the folded operators disagree with LINN.consistency for "
+                    "this LINN; falling back to LINN's operators.",
+                    stacklevel=4,
                 )
                 self.fused = False
                 return None
-            self._chain = chain
-        return self._chain
+            self._fused_checked = True
+        return scorer
 
     def _entries(self) -> list[Tensor]:
         """The held compositions ``[M, d]``, oldest to newest."""
         if self._history is not None:
             return list(self._history)
+        if self._scorer is not None and self._scorer.count == self._count:
+            return self._scorer.entries()
         if self._buffer is None or self._count == 0:
             return []
-        return list(self._ring_window()[..., : self.linn.logic_dim].unbind(0))
+        return list(self._ring_window().unbind(0))
 
     def _ring_window(self) -> Tensor:
-        """The held entries as a time-major view ``[n, M, E]``, oldest first."""
+        """The held entries as a time-major view ``[n, M, d]``, oldest first."""
         width, last = self._width, (self._count - 1) % self._width
         n = min(self._count, width)
         return self._buffer[last + width - n + 1 : last + width + 1]
@@ -275,30 +176,57 @@ class LogicConsistency(Transform):
         self._buffer[position] = entry
         self._buffer[position + self._width] = entry
 
-    def _push(self, c: Tensor, grad: bool) -> tuple[Tensor, Tensor]:
-        """Append ``c_t`` ``[M, d]``; return ``(chain^α_t, chain^0_t = c_t)``."""
+    def _push(self, c: Tensor, grad: bool) -> Tensor:
+        """Append ``c_t`` ``[M, d]`` to the window of LINN's operators; return ``chain^α_t``."""
         width, linn = self._width, self.linn
         if grad:  # differentiable: a list of compositions, stacked (copied) once per step
             history = self._history if self._history is not None else self._entries()
             self._history, self._buffer = (history + [c])[-width:], None
-            self._count += 1
-            return linn.chain_last(torch.stack(self._history, -2))[-1], c
-        chain = self._fused_chain()
-        extend = (lambda x: torch.cat([x, chain.extras(x)], -1)) if chain else (lambda x: x)
-        size = c.shape[-1] + (chain.width if chain else 0)
-        buffer = self._buffer
-        if buffer is None or buffer.dtype != c.dtype or buffer.shape[1:] != (c.shape[0], size):
-            entries = self._entries()  # (re)build, e.g. after a switch from the gradient path
-            # time-major [2W, M, E]: every entry is one contiguous block
-            self._buffer, self._history = c.new_empty(2 * width, c.shape[0], size), None
-            for j, entry in enumerate(entries):
-                self._write(self._count - len(entries) + j, extend(entry.to(c.dtype)))
-        self._write(self._count, extend(c))
+        else:
+            buffer = self._buffer
+            if buffer is None or buffer.dtype != c.dtype or buffer.shape[1] != c.shape[0]:
+                entries = self._entries()  # (re)build, e.g. after a switch of path
+                # time-major [2W, M, d]: every entry is one contiguous block
+                self._buffer, self._history = c.new_empty(2 * width, *c.shape), None
+                for j, entry in enumerate(entries):
+                    self._write(self._count - len(entries) + j, entry.to(c.dtype))
+            self._write(self._count, c)
+        self._scorer = None
         self._count += 1
-        window = self._ring_window()
-        if chain is not None:
-            return chain.deepest(window), c
-        return linn.chain_last(window.transpose(0, 1))[-1], c
+        if grad:
+            return linn.chain_last(torch.stack(self._history, -2))[-1]
+        return linn.chain_last(self._ring_window().transpose(0, 1))[-1]
+
+    def _fused_step(
+        self, latents: tuple[Tensor, ...], action: Tensor
+    ) -> tuple[Tensor, Tensor | None] | None:
+        """The step with the folded operators, or ``None`` where they are not used.
+
+        ``latents``: flat ``belief``, ``state``, ``next belief``, ``next state``.
+        """
+        belief, state, next_belief, next_state = latents
+        device = belief.device.type
+        dtype = (
+            torch.get_autocast_dtype(device)
+            if torch.is_autocast_enabled(device)
+            else torch.promote_types(belief.dtype, state.dtype)
+        )
+        scorer = self._scorer
+        if scorer is None or scorer.count != self._count:  # new rollout, or a switch of path
+            entries = self._entries()
+            scorer = self._new_scorer()
+            if scorer is None:
+                return None
+            if self._count == 0:
+                scorer.start(belief, state, dtype)
+            else:
+                scorer.load(entries, self._count, belief, state, dtype)
+        elif not scorer.matches(belief.shape[0], dtype):
+            scorer.load(scorer.entries(), self._count, belief, state, dtype)
+        out = scorer.step(action, next_belief, next_state, self.depth0)
+        self._scorer, self._buffer, self._history, self._v_next = scorer, None, None, None
+        self._count = scorer.count
+        return out
 
     def _resume(self, step: Tensor | None, belief: Tensor, batch: torch.Size) -> bool:
         """Whether this step continues the held rollout (``False``: start a fresh chain)."""
@@ -356,25 +284,37 @@ class LogicConsistency(Transform):
             return x.reshape(-1, x.shape[-1])
 
         state = self._get(tensordict, "state")
-        action = self._get(tensordict, "action").to(state.dtype)
-        next_features = flat(torch.cat([next_belief, self._get(next_tensordict, "state")], -1))
+        action = flat(self._get(tensordict, "action"))
+        next_state = self._get(next_tensordict, "state")
         if not self._resume(tensordict.get(STEP_KEY, None), belief, batch):
             self._clear()
         grad = self.reward_shaping > 0 and torch.is_grad_enabled()
-        with torch.set_grad_enabled(grad), linn.deterministic_order():
-            if self._count > 0:  # E_s(f_t) was computed as E_s(f_{t+1}) at the previous step
-                v = self._v_next
-            else:
-                v = linn.embed_state(flat(torch.cat([belief, state], -1)))
-            # m_t = E_a(cat(f_t, a_t)) (Eq. 3), concatenated in one go
-            m = linn.action_embedding(flat(torch.cat([belief, state, action], -1)))
-            c = linn.logic_and(v, m)  # c_t (Eq. 8)
-            deepest, first = self._push(c, grad)  # chain^α_t, chain^0_t (Eq. 10)
-            v_next = linn.embed_state(next_features)
-            consistency = linn.sim(linn.logic_imply(deepest, v_next), linn.true_vector)
-            if self.depth0:
-                depth0 = linn.sim(linn.logic_imply(first, v_next), linn.true_vector)
-        self._v_next, self._last_belief, self._batch = v_next, next_belief, batch
+        fused = None
+        if not grad and self.fused:
+            with torch.no_grad():
+                fused = self._fused_step(
+                    tuple(map(flat, (belief, state, next_belief, next_state))), action
+                )
+        if fused is not None:
+            consistency, depth0 = fused
+        else:
+            features = flat(torch.cat([belief, state], -1))  # f_t
+            next_features = flat(torch.cat([next_belief, next_state], -1))
+            with torch.set_grad_enabled(grad), linn.deterministic_order():
+                if self._count > 0 and self._v_next is not None:
+                    v = self._v_next  # E_s(f_t), computed as E_s(f_{t+1}) at the last step
+                else:
+                    v = linn.embed_state(features)
+                # m_t = E_a(cat(f_t, a_t)) (Eq. 3), concatenated in one go
+                m = linn.action_embedding(torch.cat([features, action.to(features.dtype)], -1))
+                c = linn.logic_and(v, m)  # c_t (Eq. 8)
+                deepest = self._push(c, grad)  # chain^α_t (Eq. 10); chain^0_t is c_t
+                self._v_next = linn.embed_state(next_features)
+                imply = linn.logic_imply
+                consistency = linn.sim(imply(deepest, self._v_next), linn.true_vector)
+                if self.depth0:
+                    depth0 = linn.sim(imply(c, self._v_next), linn.true_vector)
+        self._last_belief, self._batch = next_belief, batch
         next_tensordict.set(CONSISTENCY_KEY, consistency.reshape(*batch, 1))
         if self.depth0:
             next_tensordict.set(DEPTH0_KEY, depth0.reshape(*batch, 1))
