@@ -27,16 +27,23 @@ The "in LC" column is the direct measure of the transform's cost: the share of e
 paired ratio of two ~2.5 s updates moves by ±5-10 % between repeats on a shared machine; the
 share does not, and ``share / (1 - share)`` is what the transform adds.
 
-Where the transform's time goes (profiled at 3200 starts, no-grad rollout, fp32, 2 threads):
-about half in the chain (Σ_t min(t, α) = 435 sequential depth steps per rollout, each one
-``[3200, 72] x [72, 72]`` GEMM plus two element-wise ops in the fused recursion, which is
-2-2.4x faster than ``LINN.chain_last``'s AND calls), a fifth in the two embedding MLPs
-``E_s`` / ``E_a`` (230 → 200 → 64) per step, the rest in IMPLY, Sim and bookkeeping. That is
-about 280k multiply-adds per start and step against about 2.3M for the update itself (RSSM
-prior, reward, actor forward + backward, value), a floor near 12 % in fp32; in bf16 LINN's
-narrow GEMMs gain less from AMX than the 200/600-wide ones of the update, so the share grows.
-TorchRL's per-step TensorDict overhead is not the bottleneck here: a 30-step rollout of a
-tiny model at 3200 starts costs about 0.15 s in either env.
+Where the transform's time goes (seventh session; 3200 starts, H 30, α 30, 2 threads,
+``OMP_WAIT_POLICY=ACTIVE``, quiet). Its steps run through
+:class:`~torchrl_dmwm.envs.fused_consistency.FusedConsistency`, LINN's operators with
+consecutive linear maps folded into one matrix each: a 30-step rollout of the transform alone
+costs about 0.18 s in bf16 and 0.32 s in fp32 (LINN's own operators: 0.31 / 0.58 s). About half
+is the chain (Σ_t min(t, α) = 435 sequential depth steps, each one ``[3200, 72] x [72, 72]``
+GEMM with a per-sample bias plus a ReLU and a product, ~0.2 ms), a fifth the two embedding
+GEMMs (230 → 400 and 200 → 144 per step, ~1 TFLOPS with AMX), the rest IMPLY + Sim and the
+E_a / AND bookkeeping. Inside the actor loss's rollout the same steps cost ~0.24 s (bf16): the
+ring of the window's x-side terms (15 MB at these sizes) and the world model's activations
+compete for the caches. TorchRL's per-step overhead of a transformed env is nil here: with a
+no-op transform a no-grad rollout takes as long as without one (0.65 s). A/B of the
+transform's rollout (medians of 10-14 paired repeats): chain views made once with ping-pong
+outputs 0.94x (kept; the ping-pong outputs alone 1.00x); not kept: reusing the rings across
+rollouts (0.99x), no ring of compositions (0.98x, but then a switch of path mid-rollout could
+not rebuild the window), ``torch.compile`` of a depth step (0.33 vs 0.23 ms per call),
+oneDNN's fused ``_linear_pointwise`` binary add (0.98x of ``addmm``).
 
 Run: ``python benchmarks/bench_imagination.py`` (or ``python -m benchmarks.bench_imagination``);
 ``run(args)`` returns the table rows. ``--threads 1 --clock cpu`` gives steadier ratios on a
