@@ -103,7 +103,8 @@ class FusedConsistency:
         n1, n2 = linn.not_op.mlp[0], linn.not_op.mlp[2]
         h, r = a_x.shape[0], a_u.shape[0]
         ho, ro = o_x.shape[0], o_u.shape[0]
-        self.h, self.r, self.ho, self.embed_hidden = h, r, ho, es1.weight.shape[0]
+        self.h, self.r, self.ho, self.ro = h, r, ho, ro
+        self.embed_hidden = es1.weight.shape[0]
         mats = {}
         # f @ [W_s1; W_a1,f]^T: E_s's first layer now, E_a's feature part at the next step
         mats["first"] = torch.cat([es1.weight.float(), ea1.weight.float()[:, :features]]).T
@@ -147,7 +148,6 @@ class FusedConsistency:
         mats["or_b"] = o_b2
         mats["true"] = linn.true_vector.float() / linn.true_vector.float().norm()
         self._fp32 = {k: v.contiguous() for k, v in mats.items()}
-        self.ro = ro
 
     @staticmethod
     def supports(linn: LINN) -> bool:
