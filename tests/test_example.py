@@ -85,12 +85,20 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     run_dir = tmp_path / "run"
     # the baseline run also covers DreamerV2's truncated-Normal actor option
     actor = ["actor_critic.distribution=trunc_normal"] if algo == "dreamer" else []
-    run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY, *actor], tmp_path)
+    # the imagination feedback on (the cpu preset has it off): algo=dreamer must still zero it
+    feedback = ["feedback.imagination=0.5"]
+    run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY, *actor, *feedback], tmp_path)
     summary, ckpt = check_run_dir(run_dir, algo)
     scalars = run_dir / "logs" / "scalars" / "train"
-    feedback = (scalars / "loss_feedback_posterior.csv").read_text().splitlines()
-    values = [float(line.split(",")[-1]) for line in feedback]
-    assert (all(v == 0 for v in values)) == (algo == "dreamer")
+    lines = (scalars / "loss_feedback_posterior.csv").read_text().splitlines()
+    values = [float(line.split(",")[-1]) for line in lines]
+    assert values and (all(v == 0 for v in values)) == (algo == "dreamer")
+    imagination = scalars / "loss_feedback_imagination.csv"
+    if algo == "dreamer":  # not computed at all
+        assert not imagination.exists()
+    else:
+        values = [float(line.split(",")[-1]) for line in imagination.read_text().splitlines()]
+        assert values and all(v > 0 for v in values)
     # the cpu preset's replay value loss (actor_critic.replay_value_weight=0.3)
     lines = (scalars / "loss_value_replay.csv").read_text().strip().splitlines()
     assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
