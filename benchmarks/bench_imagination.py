@@ -31,7 +31,8 @@ Where the transform's time goes (seventh session; 3200 starts, H 30, α 30, 2 th
 ``OMP_WAIT_POLICY=ACTIVE``, quiet). Its steps run through
 :class:`~torchrl_dmwm.envs.fused_consistency.FusedConsistency`, LINN's operators with
 consecutive linear maps folded into one matrix each: a 30-step rollout of the transform alone
-costs about 0.18 s in bf16 and 0.32 s in fp32 (LINN's own operators: 0.31 / 0.58 s). About half
+costs about 0.19 s in bf16 and 0.35 s in fp32 (``bench_consistency_steps.py``; LINN's own
+operators 0.49 / 0.76 s, the sixth session's fused chain 0.31 / 0.58 s). About half
 is the chain (Σ_t min(t, α) = 435 sequential depth steps, each one ``[3200, 72] x [72, 72]``
 GEMM with a per-sample bias plus a ReLU and a product, ~0.2 ms), a fifth the two embedding
 GEMMs (230 → 400 and 200 → 144 per step, ~1 TFLOPS with AMX), the rest IMPLY + Sim and the
