@@ -60,6 +60,27 @@ def batch_consistency(linn, data, depth=None):
         return linn.consistency(features, data["action"], depth=depth)
 
 
+def assert_matches_batch(linn, data, atol=1e-5):
+    """The rollout's per-step consistency equals ``LINN.consistency`` of the whole trajectory."""
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"][..., 0],
+        batch_consistency(linn, data),
+        atol=atol,
+        rtol=0,
+    )
+
+
+def step_by_step(env, actor, starts, steps, context):
+    """``steps`` env steps from ``env.reset(starts)``, step ``t`` under ``context(t)``, stacked."""
+    td, out = env.reset(starts), []
+    for t in range(steps):
+        with context(t), set_exploration_type(ExplorationType.RANDOM):
+            td = env.step(actor(td))
+        out.append(td.clone())
+        td = env.step_mdp(td)
+    return torch.stack(out, -1)
+
+
 # ---------------------------------------------------------------------- specs
 
 
@@ -139,12 +160,7 @@ def test_rollout_batch_shapes(shape):
     assert data["next", "logic", "consistency"].shape == (*shape, 5, 1)
     assert data["next", "logic", "step"][(0,) * len(shape)].flatten().tolist() == [1, 2, 3, 4, 5]
     assert torch.isnan(data["logic", "consistency"][..., 0, :]).all()  # no transition at a reset
-    torch.testing.assert_close(
-        data["next", "logic", "consistency"][..., 0],
-        batch_consistency(linn, data),
-        atol=1e-5,
-        rtol=0,
-    )
+    assert_matches_batch(linn, data)
 
 
 def test_raw_starts_roll_out_on_the_plain_env():
@@ -206,12 +222,7 @@ def test_chain_paths_match_batch_consistency(cross, fused, expect_fused):
     env = TransformedEnv(DMWMImaginationEnv(wm), transform)
     actor, _ = make_actor_value()
     data = rollout(env, actor, make_starts(5), 7)
-    torch.testing.assert_close(
-        data["next", "logic", "consistency"][..., 0],
-        batch_consistency(linn, data),
-        atol=1e-5,
-        rtol=0,
-    )
+    assert_matches_batch(linn, data)
 
 
 def test_bf16_autocast_keeps_the_fused_chain():
@@ -242,12 +253,7 @@ def test_fused_scorer_falls_back_to_linn_operators_when_the_check_fails(monkeypa
     with pytest.warns(UserWarning, match="falling back to LINN's operators"):
         data = rollout(env, actor, make_starts(5), 6)
     assert not transform.fused
-    torch.testing.assert_close(
-        data["next", "logic", "consistency"][..., 0],
-        batch_consistency(linn, data),
-        atol=1e-5,
-        rtol=0,
-    )
+    assert_matches_batch(linn, data)
 
 
 def test_fused_scorer_check_and_supported_forms():
@@ -270,20 +276,12 @@ def test_window_survives_switching_autocast_mid_rollout():
     linn = make_linn(wm).eval()
     env = logic_env(wm, linn)
     actor, _ = make_actor_value()
-    td, steps = env.reset(make_starts(4)), []
-    for t in range(8):  # the fused window is rebuilt in the new compute dtype at each switch
-        bf16 = torch.autocast("cpu", torch.bfloat16, enabled=t % 3 == 1)
-        with bf16, set_exploration_type(ExplorationType.RANDOM):
-            td = env.step(actor(td))
-        steps.append(td.clone())
-        td = env.step_mdp(td)
-    data = torch.stack(steps, -1)
-    torch.testing.assert_close(
-        data["next", "logic", "consistency"][..., 0],
-        batch_consistency(linn, data),
-        atol=2e-2,
-        rtol=0,
-    )
+
+    def bf16(t):  # the fused window is rebuilt in the new compute dtype at each switch
+        return torch.autocast("cpu", torch.bfloat16, enabled=t % 3 == 1)
+
+    data = step_by_step(env, actor, make_starts(4), 8, bf16)
+    assert_matches_batch(linn, data, atol=2e-2)
     assert env.transform.fused and env.transform._scorer is not None
 
 
@@ -292,19 +290,9 @@ def test_window_survives_switching_gradient_mode_mid_rollout():
     linn = make_linn(wm).eval()
     env = logic_env(wm, linn, reward_shaping=0.1)
     actor, _ = make_actor_value()
-    td, steps = env.reset(make_starts(4)), []
-    for t in range(8):  # alternate: ring buffer (no grad) <-> list of compositions (grad)
-        with torch.set_grad_enabled(t % 3 == 0), set_exploration_type(ExplorationType.RANDOM):
-            td = env.step(actor(td))
-        steps.append(td.clone())
-        td = env.step_mdp(td)
-    data = torch.stack(steps, -1)
-    torch.testing.assert_close(
-        data["next", "logic", "consistency"][..., 0],
-        batch_consistency(linn, data),
-        atol=1e-5,
-        rtol=0,
-    )
+    # alternate: folded scorer's rings (no grad) <-> list of compositions (grad)
+    data = step_by_step(env, actor, make_starts(4), 8, lambda t: torch.set_grad_enabled(t % 3 == 0))
+    assert_matches_batch(linn, data)
 
 
 def test_reset_clears_the_window():
@@ -324,12 +312,7 @@ def test_reset_clears_the_window():
     more = env.rollout(3, actor, auto_reset=False, tensordict=step_mdp(second[..., -1]))
     assert more["next", "logic", "step"][0].flatten().tolist() == [7, 8, 9]
     both = torch.cat([second, more], -1)
-    torch.testing.assert_close(
-        both["next", "logic", "consistency"][..., 0],
-        batch_consistency(linn, both),
-        atol=1e-5,
-        rtol=0,
-    )
+    assert_matches_batch(linn, both)
 
 
 def test_interleaved_rollouts_raise():
