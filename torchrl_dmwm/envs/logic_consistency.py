@@ -2,13 +2,15 @@
 
 At every imagined step ``t`` the transform composes ``c_t = AND(E_s(f_t), E_a(f_t, a_t))``
 (Eq. 8, ``f = cat(belief, state)``), chains the last ``α + 1`` compositions
-``chain^α_t = c_{t-α} ∧ … ∧ c_t`` (Eq. 10, DESIGN §4) with :meth:`LINN.chain_last` and writes
+``chain^α_t = c_{t-α} ∧ … ∧ c_t`` (Eq. 10, DESIGN §4) and writes
 ``C(φ^α_t) = Sim(IMPLY(chain^α_t, E_s(f_{t+1})), T)`` (Eq. 15's consistency function) under
 ``("next", "logic", "consistency")``. It gives the numbers :meth:`LINN.consistency` gives on the
-whole trajectory in one batch, at a cost per step that does not grow with ``t``.
+whole trajectory in one batch, at a cost per step that does not grow with ``t``. Without
+gradients the step is :class:`~torchrl_dmwm.envs.fused_consistency.FusedConsistency` (LINN's
+linear maps folded together); with them, LINN's operators and :meth:`LINN.chain_last`.
 
 Where the window lives. The last ``α`` compositions are held by the transform (like TorchRL's
-``CatFrames``), in a time-major ring buffer read through views, not in the TensorDict: TorchRL's
+``CatFrames``), in time-major ring buffers read through views, not in the TensorDict: TorchRL's
 ``rollout`` stacks every entry of every step, so an ``[α, d]`` window carried as state would
 store ``H`` copies of it twice (root and ``"next"``): 1.5 GB and seconds of copying per actor
 update at the paper's sizes (3200 starts, H = α = 30, d = 64), several times the rollout. The
