@@ -27,6 +27,7 @@ import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 from torchrl_dmwm.envs.logic_consistency import STEP_KEY, LogicConsistency  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description  # noqa: E402
 from torchrl_dmwm.modules.logic import LINN  # noqa: E402
 
 BELIEF, STATE = 200, 30  # the paper's RSSM sizes
@@ -70,6 +71,7 @@ def main() -> None:
         f"(OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}); {m} starts, H {h}, depth "
         f"{args.depth}; seconds per rollout of the transform's steps, medians of {args.repeats}"
     )
+    print(cpu_description())
     print(f"{'dtype':6s} {'fused':>8s} {'linn':>8s} {'fused/linn':>11s} {'max |diff|':>11s}")
     for dtype in args.dtypes:
         autocast = (

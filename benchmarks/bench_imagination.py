@@ -73,6 +73,7 @@ from torchrl.envs import TransformedEnv  # noqa: E402
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss  # noqa: E402
 
 from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value  # noqa: E402
 from torchrl_dmwm.modules.logic import LINN  # noqa: E402
 from torchrl_dmwm.modules.world_model import DMWMWorldModel  # noqa: E402
@@ -277,6 +278,8 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             target, ok = "<= 1.10x dmwm", ratio_dmwm <= 1.10
         elif variant == "dmwm" and dtype == "bf16" and ratio is not None:
             target, ok = ">= 1.5x faster than torchrl fp32", ratio <= 1 / 1.5
+            if not cpu_has_native_bf16():
+                target += " [no native bf16 on this CPU]"
         rows.append(
             dict(
                 section="imagination",
@@ -326,6 +329,7 @@ def main(argv: list[str] | None = None) -> None:
         f"H {args.horizon}, action dim {args.action_dim}, LINN depth {args.depth}; medians of "
         f"{args.repeats} interleaved repeats, {args.clock} clock"
     )
+    print(cpu_description())
     print(format_table(run(args)))
 
 

@@ -43,6 +43,7 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
 from torchrl_dmwm.evaluation.metrics import auc  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description  # noqa: E402
 from torchrl_dmwm.modules.logic import LINN  # noqa: E402
 
 try:  # run as ``python -m benchmarks.bench_linn`` or imported by the combined benchmark
@@ -395,6 +396,7 @@ def main(argv: list[str] | None = None) -> None:
         f"medians (shared cores: noisy); B {args.batch}, T {args.steps}, depth {args.depth}, "
         f"H {args.horizon}"
     )
+    print(cpu_description())
     print(format_table(run(args)))
 
 

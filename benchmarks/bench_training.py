@@ -62,6 +62,7 @@ from torchrl.envs import (  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from benchmarks.torchrl_reference import make_dreamer_v1  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description  # noqa: E402
 
 ACTION_REPEAT = 8
 EPISODE = 1000 // ACTION_REPEAT  # agent steps per episode
@@ -200,6 +201,7 @@ def main() -> None:
         f"{args.threads} threads{', ours bf16' if args.bf16 else ''}; median of "
         f"{args.iterations} iterations"
     )
+    print(cpu_description())
     print("| loop | s / iteration | env steps / s | vs TorchRL |")
     print("|---|---|---|---|")
     base = statistics.median(times["TorchRL Dreamer-v1 loop"])

@@ -26,6 +26,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import bench_imagination, bench_linn, bench_world_model  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description  # noqa: E402
 
 SECTIONS = {
     "world_model": bench_world_model,
@@ -39,6 +40,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
     parser.add_argument("--quick", action="store_true", help="world model: 16x50 only")
     args = parser.parse_args(argv)
+    print(cpu_description())
     for name in args.sections:
         module = SECTIONS[name]
         section_args = module.add_arguments(argparse.ArgumentParser()).parse_args([])

@@ -38,6 +38,7 @@ from benchmarks.torchrl_reference import (  # noqa: E402
     make_replay_batch,
 )
 from torchrl_dmwm import LINN, DMWMLoss, DMWMOptimizers, DMWMWorldModel  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description  # noqa: E402
 
 MODEL_TERMS = ("loss_model_dyn", "loss_model_rep", "loss_model_reco", "loss_model_reward")
 
@@ -153,6 +154,7 @@ def format_table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     args = add_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
+    print(cpu_description())
     print(format_table(run(args.parse_args(argv))))
 
 

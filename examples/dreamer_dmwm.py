@@ -30,6 +30,7 @@ import json  # noqa: E402
 import random  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import hydra  # noqa: E402
@@ -57,6 +58,7 @@ from torchrl_dmwm import (  # noqa: E402
 )
 from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
+from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
 
 register_configs()
@@ -310,6 +312,12 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         raise ValueError(f"obs must be state or pixels, got {cfg.obs!r}.")
     if cfg.video and cfg.obs != "pixels":
         raise ValueError("video=true needs obs=pixels (the videos show decoded frames).")
+    if cfg.bf16 and not cpu_has_native_bf16():
+        warnings.warn(
+            f"bf16=true, but this CPU has no bf16 instructions (AMX / AVX512-BF16): the "
+            f"updates will be slower than in fp32 ({cpu_description()}).",
+            stacklevel=2,
+        )
     OmegaConf.save(cfg, run_dir / "config.yaml")
     seed_everything(cfg.seed)
 

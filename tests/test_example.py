@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from torchrl_dmwm import DMWMAgent
+from torchrl_dmwm.hardware import cpu_has_native_bf16
 from torchrl_dmwm.modules.actor_critic import TruncatedNormalParams
 
 SCRIPT = Path(__file__).parent.parent / "examples" / "dreamer_dmwm.py"
@@ -116,6 +117,21 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     assert resumed["env_steps"] > summary["env_steps"]
     assert resumed["replay_transitions"] == summary["replay_transitions"] + 12
     assert len(resumed["eval_history"]) >= len(summary["eval_history"])
+
+
+def test_bf16_smoke_run_warns_without_native_bf16(tmp_path):
+    run_dir = tmp_path / "run"
+    out = subprocess.run(
+        [sys.executable, str(SCRIPT), f"hydra.run.dir={run_dir}", *TINY, "bf16=true"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    check_run_dir(run_dir, "dmwm_ac")
+    warned = "this CPU has no bf16 instructions" in out.stderr
+    assert warned == (not cpu_has_native_bf16())
 
 
 def test_dmwm_gd_smoke_run(tmp_path):
