@@ -54,6 +54,9 @@ class FeedbackConfig:
     posterior: float = 1.0  # -mean ln C(phi) on posterior features
     imagination: float = 1.0  # logic loss on imagined rollouts, into the transition model
     imagination_starts: int | None = None  # starts per batch (None: all B * L)
+    # Not in the paper (0): both weights are 0 until this many env steps, so that System 2 has
+    # learned from System 1's data before it steers System 1.
+    start_env_steps: int = 0
 
 
 @dataclass

@@ -423,6 +423,10 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 
     def update() -> dict:
         """One gradient step of every part: S1 + S2 + feedback, then actor and value."""
+        if dmwm:  # the feedback is off until feedback.start_env_steps
+            on = counters["env_steps"] >= cfg.feedback.start_env_steps
+            model_loss.feedback_posterior_weight = cfg.feedback.posterior if on else 0.0
+            model_loss.feedback_imagination_weight = cfg.feedback.imagination if on else 0.0
         batch = replay_buffer.sample().reshape(cfg.batch_size, cfg.batch_length)
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             losses = model_loss(batch)

@@ -134,6 +134,23 @@ def test_bf16_smoke_run_warns_without_native_bf16(tmp_path):
     assert warned == (not cpu_has_native_bf16())
 
 
+def test_feedback_starts_after_start_env_steps(tmp_path):
+    run_dir = tmp_path / "run"
+    # seed episode of 12 x 8 = 96 env steps, one update; a second episode (192), one update
+    args = [f"hydra.run.dir={run_dir}", *TINY, "feedback.imagination=0.5"]
+    run([*args, "feedback.start_env_steps=150", "eval_every=100"], tmp_path)
+    scalars = run_dir / "logs" / "scalars" / "train"
+    for name in ("loss_feedback_posterior", "loss_feedback_imagination"):
+        steps = {}
+        for line in (scalars / f"{name}.csv").read_text().splitlines():
+            step, value = line.split(",")
+            steps[int(step)] = float(value)
+        assert set(steps) <= {96, 192} and steps[192] > 0, name
+        assert steps.get(96, 0.0) == 0, name
+    # the logic loss (System 2's own) trains from the start
+    assert len((scalars / "loss_logic.csv").read_text().splitlines()) == 2
+
+
 def test_dmwm_gd_smoke_run(tmp_path):
     run_dir = tmp_path / "run"
     planner = ["planner.horizon=3", "planner.candidates=8", "planner.iterations=2"]
