@@ -53,6 +53,8 @@ class FeedbackConfig:
 
     posterior: float = 1.0  # -mean ln C(phi) on posterior features
     imagination: float = 1.0  # logic loss on imagined rollouts, into the transition model
+    # depth of phi in the posterior term; None: linn.depth; 0: Eq. 16's one-step rule
+    posterior_depth: int | None = None
     imagination_starts: int | None = None  # starts per batch (None: all B * L)
     # Not in the paper (0): both weights are 0 until this many env steps, so that System 2 has
     # learned from System 1's data before it steers System 1.

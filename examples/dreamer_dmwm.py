@@ -357,6 +357,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         rep_weight=cfg.world_model.rep_weight,
         feedback_posterior_weight=cfg.feedback.posterior if dmwm else 0.0,
         feedback_imagination_weight=cfg.feedback.imagination if dmwm else 0.0,
+        feedback_posterior_depth=cfg.feedback.posterior_depth,
         imagination_horizon=cfg.imagination_horizon,
         imagination_starts=cfg.feedback.imagination_starts,
         actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,

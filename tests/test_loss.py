@@ -211,6 +211,25 @@ class TestLossTerms:
         assert 0 < out["consistency_posterior"] < 1
         assert "loss_feedback_imagination" not in out.keys()
 
+    @pytest.mark.parametrize("depth", [None, 0, 1])
+    def test_posterior_feedback_reads_phi_at_its_depth(self, depth):
+        loss, _, linn, _ = make_loss(feedback_posterior_weight=0.5, feedback_posterior_depth=depth)
+        batch = make_batch()
+        with linn.deterministic_order():  # AND / OR swap their inputs at random in training
+            out = loss(batch)
+            # the posterior features the loss used are written back into the batch
+            features = torch.cat([batch["next", "belief"], batch["next", "state"]], -1)
+            with torch.no_grad():
+                actions = batch["action"][..., 1:, :]
+                consistency = linn.consistency(features, actions, depth=depth)
+        expected = -0.5 * consistency.clamp_min(1e-6).log().mean()
+        torch.testing.assert_close(out["loss_feedback_posterior"].detach(), expected)
+        torch.testing.assert_close(out["consistency_posterior"], consistency.mean())
+
+    def test_negative_posterior_feedback_depth_raises(self):
+        with pytest.raises(ValueError, match="feedback_posterior_depth must be >= 0"):
+            make_loss(feedback_posterior_depth=-1)
+
     def test_free_nats_clamp(self):
         loss, wm, *_ = make_loss(free_nats=1e4)
         out = loss(make_batch())

@@ -48,7 +48,9 @@ class DMWMLoss(LossModule):
     - ``loss_logic`` and ``loss_logic_reg``: L_S2 (Eq. 14) on **detached** posterior features,
       so only LINN learns from them (S1 → S2).
     - ``loss_feedback_posterior = −mean ln C(φ)`` on the posterior features with LINN frozen:
-      the logical ELBO term (Eq. 16), gradient into System 1 only.
+      the logical ELBO term (Eq. 16), gradient into System 1 only. ``φ`` is the implication at
+      depth ``feedback_posterior_depth``: LINN's α by default; 0 is Eq. 16's one-step rule
+      ``z_{t-1} ∧ a_{t-1} → z_t`` (Appendix A) taken literally.
     - ``loss_feedback_imagination``: the logic loss (Eq. 12, summed over depths, without
       LINN's negatives) of
       ``imagination_horizon``-step prior rollouts from detached posterior starts under the given
@@ -86,6 +88,8 @@ class DMWMLoss(LossModule):
         logic_weight: weight of LINN's own loss (``loss_logic`` and ``loss_logic_reg``).
         feedback_posterior_weight: weight of the S2 → S1 logical ELBO term.
         feedback_imagination_weight: weight of the imagination feedback term.
+        feedback_posterior_depth: chain depth of ``φ`` in the posterior feedback (and in
+            ``consistency_posterior`` / ``global_chain``); ``None`` uses ``linn.depth``.
         imagination_horizon: imagined steps for the imagination feedback (paper: 30).
         imagination_starts: number of posterior states the imagination starts from, sampled
             without replacement from the ``B * T`` of a batch; ``None`` uses all of them.
@@ -175,6 +179,7 @@ class DMWMLoss(LossModule):
         logic_weight: float = 1.0,
         feedback_posterior_weight: float = 1.0,
         feedback_imagination_weight: float = 1.0,
+        feedback_posterior_depth: int | None = None,
         imagination_horizon: int = 30,
         imagination_starts: int | None = None,
         actor: TensorDictModule | None = None,
@@ -193,6 +198,10 @@ class DMWMLoss(LossModule):
             )
         if imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {imagination_horizon}.")
+        if feedback_posterior_depth is not None and feedback_posterior_depth < 0:
+            raise ValueError(
+                f"feedback_posterior_depth must be >= 0 or None, got {feedback_posterior_depth}."
+            )
         self.world_model = world_model
         self.linn = linn
         self.free_nats = free_nats
@@ -204,6 +213,7 @@ class DMWMLoss(LossModule):
         self.logic_weight = logic_weight
         self.feedback_posterior_weight = feedback_posterior_weight
         self.feedback_imagination_weight = feedback_imagination_weight
+        self.feedback_posterior_depth = feedback_posterior_depth
         self.imagination_horizon = imagination_horizon
         self.imagination_starts = imagination_starts
         self.check_finite = check_finite
@@ -348,7 +358,9 @@ class DMWMLoss(LossModule):
             if name.startswith("r") or name.startswith("logic_"):
                 out[f"logic_{name}" if name.startswith("r") else name] = value
         with hold_out_net(self.linn):
-            phi = self.linn.implication(features, actions.detach())
+            phi = self.linn.implication(
+                features, actions.detach(), depth=self.feedback_posterior_depth
+            )
             consistency = self.linn.sim(phi, self.linn.true_vector)
             out["loss_feedback_posterior"] = (
                 -self.feedback_posterior_weight * consistency.clamp_min(1e-6).log().mean()
