@@ -22,11 +22,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import torch  # noqa: E402
 from dm_control.utils.rewards import tolerance  # noqa: E402
 
-from torchrl_dmwm.agent import DMWMAgent  # noqa: E402
-from torchrl_dmwm.envs import make_env  # noqa: E402
-from torchrl_dmwm.evaluation.episodes import collect_episodes, episode_returns  # noqa: E402
-from torchrl_dmwm.evaluation.runs import CHECKPOINT_FILE, HELD_OUT_SEED_OFFSET  # noqa: E402
-from torchrl_dmwm.modules.policy import make_policy  # noqa: E402
+from torchrl_dmwm.evaluation.episodes import episode_returns  # noqa: E402
+from torchrl_dmwm.evaluation.runs import (  # noqa: E402
+    CHECKPOINT_FILE,
+    HELD_OUT_SEED_OFFSET,
+    play_checkpoint,
+)
 
 FACTORS = ("upright", "centered", "small_control", "small_velocity")
 
@@ -47,21 +48,11 @@ def reward_factors(observation: torch.Tensor, action: torch.Tensor) -> dict[str,
 def analyse(run_dir: str, episodes: int) -> dict:
     """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means."""
     checkpoint = torch.load(f"{run_dir}/{CHECKPOINT_FILE}", map_location="cpu", weights_only=False)
-    agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
-    agent.eval()
-    env_info = dict(checkpoint["env"])
+    env_info = checkpoint["env"]
     if not env_info["name"].startswith("cartpole-") or env_info.get("from_pixels"):
         raise ValueError(f"{run_dir}: needs a state cartpole run, got {env_info['name']}.")
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
-    options = {k: env_info.get(k) for k in ("action_repeat", "max_episode_steps")}
-    env = make_env(
-        env_info["name"], seed=seed, **{k: v for k, v in options.items() if v is not None}
-    )
-    try:
-        policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
-        played = collect_episodes(env, policy, episodes)
-    finally:
-        env.close()
+    _, played = play_checkpoint(checkpoint, episodes, seed)
     mask = played.get("mask")
     factors = reward_factors(played.get(("next", "observation")), played.get("action"))
     row = {"return": episode_returns(played).mean().item()}

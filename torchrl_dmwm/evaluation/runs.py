@@ -47,6 +47,7 @@ __all__ = [
     "find_runs",
     "load_evaluation",
     "load_run",
+    "play_checkpoint",
     "run_fields",
 ]
 
@@ -171,6 +172,33 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int):
+    """Rebuild a checkpoint's agent and env and play deterministic episodes with it.
+
+    Args:
+        checkpoint: a loaded ``checkpoints/last.pt`` of the training script.
+        n_episodes: episodes to play (policy: posterior mean, actor mean, no noise).
+        seed: seed of the env (:func:`~torchrl_dmwm.envs.make_env`, the checkpoint's options).
+
+    Returns:
+        ``(agent, episodes)``: the :class:`DMWMAgent` in eval mode and the ``[E, T]`` episodes
+        of :func:`~torchrl_dmwm.evaluation.episodes.collect_episodes`.
+    """
+    from torchrl_dmwm.agent import DMWMAgent
+    from torchrl_dmwm.envs import make_env
+    from torchrl_dmwm.modules.policy import make_policy
+
+    agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
+    agent.eval()
+    env_info = dict(checkpoint["env"])
+    env = make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
+    try:
+        policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
+        return agent, collect_episodes(env, policy, n_episodes)
+    finally:
+        env.close()
+
+
 def evaluate_run(
     run_dir: str | Path,
     *,
@@ -213,10 +241,6 @@ def evaluate_run(
     Raises:
         FileNotFoundError: if the run has no ``checkpoints/last.pt``.
     """
-    from torchrl_dmwm.agent import DMWMAgent
-    from torchrl_dmwm.envs import make_env
-    from torchrl_dmwm.modules.policy import make_policy
-
     run_dir = Path(run_dir)
     checkpoint_path = run_dir / CHECKPOINT_FILE
     if not checkpoint_path.is_file():
@@ -246,15 +270,8 @@ def evaluate_run(
 
     start_time = time.perf_counter()
     checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
-    agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
-    agent.eval()
+    agent, episodes = play_checkpoint(checkpoint, n_episodes, seed)
     env_info = dict(checkpoint["env"])
-    env = make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
-    try:
-        policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
-        episodes = collect_episodes(env, policy, n_episodes)
-    finally:
-        env.close()
 
     returns = episode_returns(episodes)
     lengths = episodes.get("mask").sum(-1)
