@@ -93,6 +93,10 @@ class ActorCriticConfig:
     # Not in the paper (DreamerV3: 0.3): the value also regresses on the replayed posterior
     # states towards TD(λ) returns of the real rewards, at this weight per step. 0 is the paper's.
     replay_value_weight: float = 0.0
+    # Dreamer samples the prior state at every imagined step; false rolls the prior mean instead
+    # (deterministic imagination, not in the paper), for deterministic tasks where the prior's
+    # noise swamps the small corrections a task like cartpole-balance needs.
+    imagination_sample: bool = True
 
 
 @dataclass

@@ -362,7 +362,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         imagination_starts=cfg.feedback.imagination_starts,
         actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
     )
-    imagination_env = DMWMImaginationEnv(agent.world_model)
+    imagination_env = DMWMImaginationEnv(
+        agent.world_model, sample=cfg.actor_critic.imagination_sample
+    )
     actor_loss = DreamerActorLoss(
         agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
     )

@@ -151,6 +151,24 @@ def test_feedback_starts_after_start_env_steps(tmp_path):
     assert len((scalars / "loss_logic.csv").read_text().splitlines()) == 2
 
 
+def test_imagination_sample_false_rolls_the_prior_mean(tmp_path):
+    """Same seed and first batch: the model loss is equal, the imagined actor loss is not."""
+
+    def first_losses(sample: bool) -> dict:
+        run_dir = tmp_path / f"sample_{sample}"
+        args = ["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, "max_updates=1"]
+        run([*args, f"actor_critic.imagination_sample={str(sample).lower()}"], tmp_path)
+        scalars = run_dir / "logs" / "scalars" / "train"
+        return {
+            name: float((scalars / f"{name}.csv").read_text().split(",")[-1])
+            for name in ("loss_model_reco", "loss_actor")
+        }
+
+    sampled, mean = first_losses(True), first_losses(False)
+    assert sampled["loss_model_reco"] == mean["loss_model_reco"]
+    assert math.isfinite(mean["loss_actor"]) and mean["loss_actor"] != sampled["loss_actor"]
+
+
 def test_dmwm_gd_smoke_run(tmp_path):
     run_dir = tmp_path / "run"
     planner = ["planner.horizon=3", "planner.candidates=8", "planner.iterations=2"]
