@@ -23,9 +23,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from torchrl_dmwm import DMWMAgent, make_env  # noqa: E402
+from torchrl_dmwm import DMWMAgent  # noqa: E402
 from torchrl_dmwm.evaluation.metrics import filter_posterior, observation_target  # noqa: E402
-from torchrl_dmwm.evaluation.runs import CHECKPOINT_FILE, HELD_OUT_SEED_OFFSET  # noqa: E402
+from torchrl_dmwm.evaluation.runs import (  # noqa: E402
+    CHECKPOINT_FILE,
+    HELD_OUT_SEED_OFFSET,
+    checkpoint_env,
+)
 
 
 @torch.no_grad()
@@ -92,14 +96,8 @@ def main(argv: list[str] | None = None) -> None:
         f"{args.run_dir}/{CHECKPOINT_FILE}", map_location="cpu", weights_only=False
     )
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"]).eval()
-    spec = checkpoint["env"]
-    env = make_env(
-        spec["name"],
-        from_pixels=spec["from_pixels"],
-        image_size=spec["image_size"],
-        action_repeat=spec["action_repeat"],
-        max_episode_steps=spec["max_episode_steps"],
-        seed=int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET + args.seed,
+    env = checkpoint_env(
+        checkpoint, int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET + args.seed
     )
     constant = torch.full(env.action_spec.shape, args.action)
     episode = env.rollout(args.context + args.horizon, lambda td: td.set("action", constant))

@@ -94,8 +94,8 @@ class ActorCriticConfig:
     # states towards TD(λ) returns of the real rewards, at this weight per step. 0 is the paper's.
     replay_value_weight: float = 0.0
     # Dreamer samples the prior state at every imagined step; false rolls the prior mean instead
-    # (deterministic imagination, not in the paper), for deterministic tasks where the prior's
-    # noise swamps the small corrections a task like cartpole-balance needs.
+    # (deterministic imagination, not in the paper). On state cartpole-balance it did worse than
+    # sampling (one seed, docs/results/README.md).
     imagination_sample: bool = True
 
 

@@ -47,6 +47,7 @@ __all__ = [
     "find_runs",
     "load_evaluation",
     "load_run",
+    "checkpoint_env",
     "play_checkpoint",
     "run_fields",
 ]
@@ -172,6 +173,14 @@ def _write_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+def checkpoint_env(checkpoint: dict, seed: int):
+    """The env a checkpoint was trained on (its name and options), seeded with ``seed``."""
+    from torchrl_dmwm.envs import make_env
+
+    env_info = dict(checkpoint["env"])
+    return make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
+
+
 def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int):
     """Rebuild a checkpoint's agent and env and play deterministic episodes with it.
 
@@ -185,13 +194,11 @@ def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int):
         of :func:`~torchrl_dmwm.evaluation.episodes.collect_episodes`.
     """
     from torchrl_dmwm.agent import DMWMAgent
-    from torchrl_dmwm.envs import make_env
     from torchrl_dmwm.modules.policy import make_policy
 
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
     agent.eval()
-    env_info = dict(checkpoint["env"])
-    env = make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
+    env = checkpoint_env(checkpoint, seed)
     try:
         policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
         return agent, collect_episodes(env, policy, n_episodes)
