@@ -60,6 +60,7 @@ from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa:
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
+from torchrl_dmwm.run_logs import set_aside_rows_after  # noqa: E402
 
 register_configs()
 
@@ -403,6 +404,10 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["random"])
         replay_buffer.loads(run_dir / "replay")
+        # a run killed between checkpoints has logged rows past its checkpoint
+        logs = run_dir / "logs"
+        if cfg.logger == "csv" and (aside := set_aside_rows_after(logs, counters["env_steps"])):
+            print(f"resume: csv rows logged after the checkpoint moved to {aside}")
 
     logger = build_logger(cfg, run_dir)
 

@@ -109,9 +109,18 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     assert isinstance(rebuilt.actor.module[0].module, TruncatedNormalParams) == (algo == "dreamer")
     if algo == "dreamer":
         return
+    # as if the run had been killed after logging past its last checkpoint
+    kl_log = scalars / "kl.csv"
+    rows_before = len(kl_log.read_text().splitlines())
+    with kl_log.open("a") as file:
+        file.write(f"{summary['env_steps'] + 10_000},123.0\n")
     # resume: one more iteration, counters continue, replay data reattached
     run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
     resumed = json.loads((run_dir / "summary.json").read_text())
+    steps = [int(line.split(",")[0]) for line in kl_log.read_text().splitlines()]
+    assert steps == sorted(steps) and len(steps) > rows_before  # no row of the discarded step
+    aside = run_dir / "logs" / f"after_checkpoint_{summary['env_steps']}" / "scalars" / "train"
+    assert (aside / "kl.csv").read_text() == f"{summary['env_steps'] + 10_000},123.0\n"
     assert resumed["updates"] == 3
     assert resumed["episodes"] == summary["episodes"] + 1
     assert resumed["env_steps"] > summary["env_steps"]

@@ -1,0 +1,50 @@
+"""Resuming sets aside the csv rows a killed run logged after its last checkpoint."""
+
+import pytest
+
+from torchrl_dmwm.run_logs import set_aside_rows_after
+
+
+def write(path, rows):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"{step},{value}\n" for step, value in rows))
+
+
+def test_rows_after_the_step_move_to_a_side_dir(tmp_path):
+    write(tmp_path / "scalars" / "eval" / "return.csv", [(5, 1.0), (10, 2.0), (15, 3.0)])
+    write(tmp_path / "scalars" / "kl.csv", [(1, 0.5), (10, 0.25)])
+    aside = set_aside_rows_after(tmp_path, 10)
+    assert aside == tmp_path / "after_checkpoint_10"
+    assert (tmp_path / "scalars" / "eval" / "return.csv").read_text() == "5,1.0\n10,2.0\n"
+    assert (aside / "scalars" / "eval" / "return.csv").read_text() == "15,3.0\n"
+    assert (tmp_path / "scalars" / "kl.csv").read_text() == "1,0.5\n10,0.25\n"  # untouched
+    assert not (aside / "scalars" / "kl.csv").exists()
+
+
+def test_nothing_to_set_aside(tmp_path):
+    assert set_aside_rows_after(tmp_path, 10) is None  # no scalars dir (e.g. first iteration)
+    write(tmp_path / "scalars" / "kl.csv", [(1, 0.5)])
+    assert set_aside_rows_after(tmp_path, 10) is None
+    assert not (tmp_path / "after_checkpoint_10").exists()
+
+
+def test_a_second_interruption_adds_to_the_side_file(tmp_path):
+    log = tmp_path / "scalars" / "kl.csv"
+    write(log, [(10, 1.0), (20, 2.0)])
+    set_aside_rows_after(tmp_path, 10)
+    with log.open("a") as file:
+        file.write("30,3.0\n")
+    set_aside_rows_after(tmp_path, 10)
+    assert log.read_text() == "10,1.0\n"
+    assert (tmp_path / "after_checkpoint_10" / "scalars" / "kl.csv").read_text() == (
+        "20,2.0\n30,3.0\n"
+    )
+
+
+def test_a_row_that_is_not_step_value_raises_and_leaves_the_file(tmp_path):
+    log = tmp_path / "scalars" / "kl.csv"
+    log.parent.mkdir()
+    log.write_text("10,1.0\nstep,value\n20,2.0\n")
+    with pytest.raises(ValueError, match=r"kl.csv:2: expected 'step,value'"):
+        set_aside_rows_after(tmp_path, 10)
+    assert log.read_text() == "10,1.0\nstep,value\n20,2.0\n"

@@ -1,0 +1,49 @@
+"""Keep a resumed run's csv scalar logs consistent with its checkpoint.
+
+TorchRL's ``CSVLogger`` appends ``step,value`` rows to ``<log_dir>/scalars/<name>.csv``. A run
+stopped between two checkpoints has logged rows past its last checkpoint; resuming replays those
+env steps and would append a second, different row for each of them. Before resuming, those rows
+are moved (not deleted) to ``<log_dir>/after_checkpoint_<step>/scalars/<name>.csv``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
+    """Move the csv scalar rows logged after ``step`` out of the run's logs.
+
+    Args:
+        log_dir: the csv logger's experiment dir (holds ``scalars/``).
+        step: the checkpoint's env-step counter; rows with a larger step are set aside.
+
+    Returns:
+        The dir the set-aside rows were written to, ``None`` when there were none.
+
+    Raises:
+        ValueError: a row that is not ``step,value`` (the file is left as it was).
+    """
+    scalars = Path(log_dir) / "scalars"
+    if not scalars.is_dir():
+        return None
+    aside_dir = Path(log_dir) / f"after_checkpoint_{step}"
+    moved = False
+    for path in sorted(scalars.rglob("*.csv")):
+        kept, later = [], []
+        for number, line in enumerate(path.read_text().splitlines(), start=1):
+            head, sep, _ = line.partition(",")
+            if not sep or not head.lstrip("-").isdigit():
+                raise ValueError(f"{path}:{number}: expected 'step,value', got {line!r}.")
+            (later if int(head) > step else kept).append(line + "\n")
+        if not later:
+            continue
+        aside = aside_dir / "scalars" / path.relative_to(scalars)
+        aside.parent.mkdir(parents=True, exist_ok=True)
+        with aside.open("a") as file:  # a second interrupted resume adds to the same file
+            file.writelines(later)
+        tmp = path.with_suffix(".csv.tmp")
+        tmp.write_text("".join(kept))
+        tmp.replace(path)  # atomic: the log is either the old or the trimmed file
+        moved = True
+    return aside_dir if moved else None
