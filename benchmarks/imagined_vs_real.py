@@ -43,8 +43,9 @@ from tensordict import TensorDict  # noqa: E402
 from torch import nn  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
-from torchrl_dmwm import DMWMAgent, make_env, make_policy  # noqa: E402
+from torchrl_dmwm import DMWMAgent, make_policy  # noqa: E402
 from torchrl_dmwm.evaluation.metrics import filter_posterior, imagine  # noqa: E402
+from torchrl_dmwm.evaluation.runs import checkpoint_env  # noqa: E402
 
 CONSTANTS = (-1.0, -0.5, 0.0, 0.5, 1.0)
 
@@ -122,20 +123,8 @@ def main() -> None:
     torch.manual_seed(args.seed)
     checkpoint = torch.load(args.run_dir / "checkpoints" / "last.pt", weights_only=False)
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"]).eval()
-    spec = checkpoint["env"]
-
-    def env_factory():
-        return make_env(
-            spec["name"],
-            from_pixels=spec["from_pixels"],
-            image_size=spec["image_size"],
-            action_repeat=spec["action_repeat"],
-            max_episode_steps=spec["max_episode_steps"],
-            seed=args.seed,
-        )
-
     steps = 10_000  # the env's own limit ends the episode
-    env = env_factory()
+    env = checkpoint_env(checkpoint, args.seed)
     if args.starts == "actor":
         episodes = actor_episode(env, agent, steps)[None]
     else:
@@ -153,7 +142,7 @@ def main() -> None:
             rewards, value, total = imagined_score(
                 agent, policy, state, belief, args.horizon, args.gamma
             )
-            real = real_return(env_factory(), agent, name, steps)
+            real = real_return(checkpoint_env(checkpoint, args.seed), agent, name, steps)
             print(f"| {name} | {real:.1f} | {rewards:.2f} | {value:.2f} | {total:.2f} |")
 
 
