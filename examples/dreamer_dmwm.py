@@ -25,6 +25,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (torchrl.envs does)
 
+import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
 import random  # noqa: E402
@@ -143,15 +144,21 @@ def build_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffe
 
 
 def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, random_frames):
-    """One episode per batch; random actions for the seed episodes (Algorithm 1)."""
+    """One episode per batch; random actions for the seed episodes (Algorithm 1).
+
+    ``env`` is the single collector's env; ``multi_async`` workers build their own, worker ``i``
+    seeded ``seed + i``, with the policy's recurrent-state primer like ``env``.
+    """
     if cfg.collector == "multi_async":
 
-        def make_worker_env():
+        def make_worker_env(worker: int):
             torch.set_num_threads(1)  # spinning torch threads starve the software renderer
-            return build_env(cfg, cfg.seed)
+            worker_env = build_env(cfg, cfg.seed + worker)
+            worker_env.append_transform(policy.make_tensordict_primer())
+            return worker_env
 
         return MultiAsyncCollector(
-            [make_worker_env] * cfg.num_workers,
+            [functools.partial(make_worker_env, worker) for worker in range(cfg.num_workers)],
             policy,
             frames_per_batch=frames_per_episode,
             total_frames=total_frames,

@@ -193,6 +193,14 @@ def test_dmwm_gd_smoke_run(tmp_path):
         assert values and all(v > 0 for v in values), name
 
 
+def test_multi_async_collector_smoke_run(tmp_path):
+    run_dir = tmp_path / "run"
+    workers = ["collector=multi_async", "num_workers=2"]
+    run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *workers], tmp_path)
+    summary, _ = check_run_dir(run_dir, "dreamer")
+    assert summary["episodes"] == 2 and summary["replay_transitions"] == 2 * 12
+
+
 def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
     run_dir = tmp_path / "run"
     tiny = [a for a in TINY if not a.startswith("max_updates")]
