@@ -28,6 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (tor
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import random  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -192,8 +193,15 @@ def build_logger(cfg: DictConfig, run_dir: Path):
     )
 
 
-def optimizer_step(loss, optimizer, module, grad_clip: float) -> float:
-    """Backward, clip ``module``'s gradient norm, step; returns the norm before clipping."""
+def optimizer_step(loss, optimizer, module, grad_clip: float, name: str) -> float:
+    """Backward, clip ``module``'s gradient norm, step; returns the norm before clipping.
+
+    Raises:
+        FloatingPointError: a non-finite ``name`` loss (before any parameter changes, so the
+            last checkpoint stays the last good state).
+    """
+    if not torch.isfinite(loss):
+        raise FloatingPointError(f"non-finite {name} loss ({loss.item()}); nothing was updated.")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip).item()
@@ -294,20 +302,47 @@ def write_summary(run_dir, cfg, counters, eval_history, wall_time):
         plt.close(fig)
 
 
+RESUME_OVERRIDES = ("resume", "total_env_steps", "max_updates", "progress")
+
+
 def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
-    """A fresh run lives in Hydra's output dir; ``resume=DIR`` reloads DIR's config and state."""
+    """A fresh run lives in Hydra's output dir; ``resume=DIR`` reloads DIR's checkpoint.
+
+    Raises:
+        FileExistsError: a fresh run into a dir that already holds a run.
+        ValueError: on resume, an override other than the budgets, or a budget already spent.
+    """
     if cfg.resume:
         run_dir = Path(cfg.resume)
         if not (run_dir / CHECKPOINT).exists():
             raise FileNotFoundError(f"resume: no {CHECKPOINT} in {run_dir}.")
-        saved = OmegaConf.load(run_dir / "config.yaml")
-        # the saved run defines the experiment; only budgets may be extended on resume
-        for key in ("total_env_steps", "max_updates", "progress"):
-            saved[key] = cfg[key]
-        saved.resume = str(run_dir)
+        # the checkpoint's config defines the experiment; only the budgets may change
+        fixed = [
+            o for o in HydraConfig.get().overrides.task if o.split("=")[0] not in RESUME_OVERRIDES
+        ]
+        if fixed:
+            raise ValueError(
+                f"resume: only {', '.join(RESUME_OVERRIDES[1:])} can be overridden, the run "
+                f"fixes the rest; got {' '.join(fixed)}."
+            )
         state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+        saved = OmegaConf.create(state["config"])
+        for key in RESUME_OVERRIDES:
+            saved[key] = cfg[key] if key != "resume" else str(run_dir)
+        env_steps, updates = state["counters"]["env_steps"], state["counters"]["updates"]
+        if env_steps >= saved.total_env_steps or updates >= (saved.max_updates or math.inf):
+            raise ValueError(
+                f"resume: the run is done ({env_steps} env steps, {updates} updates); pass a "
+                f"larger total_env_steps= (now {saved.total_env_steps}) or max_updates= "
+                f"(now {saved.max_updates}) to continue it."
+            )
         return saved, run_dir, state
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    if (run_dir / CHECKPOINT).exists() or (run_dir / "replay").exists():
+        raise FileExistsError(
+            f"{run_dir} already holds a run (checkpoints/ or replay/): pick a new hydra.run.dir, "
+            f"or continue it with resume={run_dir} if it has a checkpoint."
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     return cfg, run_dir, None
 
@@ -453,7 +488,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             if ac.entropy_weight > 0:
                 entropy = imagined_actor_entropy(agent.actor, imagined)
                 loss_actor = loss_actor - ac.entropy_weight * entropy.sum(-1).mean()
-        grad_norms["actor"] = optimizer_step(loss_actor, actor_optim, agent.actor, cfg.grad_clip)
+        grad_norms["actor"] = optimizer_step(
+            loss_actor, actor_optim, agent.actor, cfg.grad_clip, "actor"
+        )
         with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
             value_td, _ = value_loss(imagined)
             loss_value = value_td["loss_value"]
@@ -461,7 +498,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
                 # TorchRL's imagined value loss sums its H steps: weigh the replay states alike
                 replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
                 loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
-        grad_norms["value"] = optimizer_step(loss_value, value_optim, agent.value, cfg.grad_clip)
+        grad_norms["value"] = optimizer_step(
+            loss_value, value_optim, agent.value, cfg.grad_clip, "value"
+        )
         metrics = {f"train/{k}": v.item() for k, v in losses.items()}
         metrics["train/loss_actor"] = actor_td["loss_actor"].item()
         if ac.entropy_weight > 0:
@@ -500,7 +539,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         from tqdm import tqdm
 
         progress = tqdm(total=cfg.total_env_steps, initial=counters["env_steps"], unit="step")
-    start_time = time.time()
+    start_time, start_env_steps = time.time(), counters["env_steps"]  # this process's share
     previous_wall_time = counters.get("wall_time_s", 0.0)
     last_return, last_loss = float("nan"), float("nan")
     iteration_start = time.time()
@@ -525,7 +564,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
                     break
             update_time = time.time() - update_start
             metrics["train/update_time_s"] = update_time / steps
-            metrics["train/env_steps_per_s"] = counters["env_steps"] / (time.time() - start_time)
+            metrics["train/env_steps_per_s"] = (counters["env_steps"] - start_env_steps) / (
+                time.time() - start_time
+            )
             # one iteration of Algorithm 1: this episode's collection + its C updates
             iteration_time = time.time() - iteration_start
             metrics["train/iteration_time_s"] = iteration_time

@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -210,6 +211,29 @@ def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
     run([*args, "total_env_steps=192"], tmp_path)
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["episodes"] == 2 and summary["updates"] == (1 + 3) + 1
+
+
+def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
+    run_dir = tmp_path / "run"
+    run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
+    written = {p: p.read_bytes() for p in (run_dir / "config.yaml", run_dir / "summary.json")}
+    stderr = run_failing(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
+    assert f"{run_dir} already holds a run" in stderr
+    # the resume override may only extend the budgets
+    stderr = run_failing([f"resume={run_dir}", "max_updates=3", "batch_size=4"], tmp_path)
+    assert "resume: only total_env_steps, max_updates, progress can be overridden" in stderr
+    assert "batch_size=4" in stderr
+    stderr = run_failing([f"resume={run_dir}", "max_updates=2"], tmp_path)
+    assert "resume: the run is done (" in stderr and "2 updates" in stderr
+    assert all(p.read_bytes() == content for p, content in written.items())
+
+
+def test_a_non_finite_actor_loss_stops_the_run(tmp_path):
+    bad_weight = "actor_critic.entropy_weight=inf"
+    stderr = run_failing(
+        ["algo=dreamer", f"hydra.run.dir={tmp_path / 'run'}", *TINY, bad_weight], tmp_path
+    )
+    assert re.search(r"non-finite actor loss \((-?inf|nan)\); nothing was updated", stderr)
 
 
 def test_unknown_algo_is_refused(tmp_path):
