@@ -97,6 +97,10 @@ class ActorCriticConfig:
     # (deterministic imagination, not in the paper). On state cartpole-balance it did worse than
     # sampling (one seed, docs/results/README.md).
     imagination_sample: bool = True
+    # The actor imagines through LogicConsistency, which scores every imagined step (logged as
+    # train/consistency_imagined). Not in the paper: > 0 adds this weight * ln C(φ^α_t) to each
+    # imagined reward (reward shaping by System 2). 0, the paper's, leaves the rewards alone.
+    logic_reward_shaping: float = 0.0
 
 
 @dataclass

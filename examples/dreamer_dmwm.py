@@ -42,7 +42,7 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from torchrl.collectors import Collector, MultiAsyncCollector  # noqa: E402
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
-from torchrl.envs import StepCounter  # noqa: E402
+from torchrl.envs import StepCounter, TransformedEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators  # noqa: E402
 from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
@@ -58,7 +58,11 @@ from torchrl_dmwm import (  # noqa: E402
     make_env,
     make_policy,
 )
-from torchrl_dmwm.envs import DMWMImaginationEnv, default_action_repeat  # noqa: E402
+from torchrl_dmwm.envs import (  # noqa: E402
+    DMWMImaginationEnv,
+    LogicConsistency,
+    default_action_repeat,
+)
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
@@ -405,8 +409,11 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         imagination_starts=cfg.feedback.imagination_starts,
         actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
     )
-    imagination_env = DMWMImaginationEnv(
-        agent.world_model, sample=cfg.actor_critic.imagination_sample
+    imagination_env = TransformedEnv(
+        DMWMImaginationEnv(agent.world_model, sample=cfg.actor_critic.imagination_sample),
+        LogicConsistency(
+            agent.linn, reward_shaping=cfg.actor_critic.logic_reward_shaping if dmwm else 0.0
+        ),
     )
     actor_loss = DreamerActorLoss(
         agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
@@ -503,6 +510,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         )
         metrics = {f"train/{k}": v.item() for k, v in losses.items()}
         metrics["train/loss_actor"] = actor_td["loss_actor"].item()
+        metrics["train/consistency_imagined"] = (
+            imagined["next", "logic", "consistency"].mean().item()
+        )
         if ac.entropy_weight > 0:
             metrics["train/actor_entropy"] = entropy.mean().item()
         metrics["train/loss_value"] = value_td["loss_value"].item()

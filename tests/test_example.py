@@ -75,7 +75,8 @@ def check_run_dir(run_dir: Path, algo: str):
         assert torch.isfinite(tensor).all()
     scalars = run_dir / "logs" / "scalars"
     # train/actor_entropy: the cpu preset's entropy bonus (actor_critic.entropy_weight)
-    for name in ["train/loss_model_reco", "train/loss_logic", "train/actor_entropy", "eval/return"]:
+    logged = ["loss_model_reco", "loss_logic", "actor_entropy", "consistency_imagined"]
+    for name in [*(f"train/{n}" for n in logged), "eval/return"]:
         lines = (scalars / f"{name}.csv").read_text().strip().splitlines()
         assert lines and all(math.isfinite(float(line.split(",")[-1])) for line in lines)
     assert (run_dir / "eval_return.png").stat().st_size > 0
@@ -161,22 +162,33 @@ def test_feedback_starts_after_start_env_steps(tmp_path):
     assert len((scalars / "loss_logic.csv").read_text().splitlines()) == 2
 
 
+def first_update(tmp_path, algo: str, override: str) -> dict:
+    """The logged train scalars of a run's first update."""
+    run_dir = tmp_path / f"{algo}_{override.replace('=', '_')}"
+    run([f"algo={algo}", f"hydra.run.dir={run_dir}", *TINY, "max_updates=1", override], tmp_path)
+    scalars = run_dir / "logs" / "scalars" / "train"
+    return {p.stem: float(p.read_text().split(",")[-1]) for p in scalars.glob("*.csv")}
+
+
 def test_imagination_sample_false_rolls_the_prior_mean(tmp_path):
     """Same seed and first batch: the model loss is equal, the imagined actor loss is not."""
-
-    def first_losses(sample: bool) -> dict:
-        run_dir = tmp_path / f"sample_{sample}"
-        args = ["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, "max_updates=1"]
-        run([*args, f"actor_critic.imagination_sample={str(sample).lower()}"], tmp_path)
-        scalars = run_dir / "logs" / "scalars" / "train"
-        return {
-            name: float((scalars / f"{name}.csv").read_text().split(",")[-1])
-            for name in ("loss_model_reco", "loss_actor")
-        }
-
-    sampled, mean = first_losses(True), first_losses(False)
+    sampled = first_update(tmp_path, "dreamer", "actor_critic.imagination_sample=true")
+    mean = first_update(tmp_path, "dreamer", "actor_critic.imagination_sample=false")
     assert sampled["loss_model_reco"] == mean["loss_model_reco"]
     assert math.isfinite(mean["loss_actor"]) and mean["loss_actor"] != sampled["loss_actor"]
+
+
+@pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
+def test_logic_reward_shaping_changes_the_actor_loss_of_dmwm_ac_only(tmp_path, algo):
+    plain = first_update(tmp_path, algo, "actor_critic.logic_reward_shaping=0")
+    shaped = first_update(tmp_path, algo, "actor_critic.logic_reward_shaping=1")
+    assert shaped["loss_model_reco"] == plain["loss_model_reco"]
+    assert shaped["consistency_imagined"] == plain["consistency_imagined"]
+    assert 0 < plain["consistency_imagined"] < 1
+    # the shaped imagined reward r + ln C is lower (ln C < 0): a larger actor loss, -λ-return
+    assert (shaped["loss_actor"] > plain["loss_actor"]) == (algo == "dmwm_ac")
+    if algo == "dreamer":  # the baseline has no S2 feedback of any kind
+        assert shaped["loss_actor"] == plain["loss_actor"]
 
 
 def test_dmwm_gd_smoke_run(tmp_path):
