@@ -375,7 +375,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     acting = agent.actor
     if cfg.algo == "dmwm_gd":  # Algorithm 2: plan in the world model instead of sampling the actor
         acting = GradMPCPlanner(
-            DMWMImaginationEnv(agent.world_model),
+            DMWMImaginationEnv.from_world_model(agent.world_model, train_env),
             planning_horizon=cfg.planner.horizon,
             num_candidates=cfg.planner.candidates,
             optim_steps=cfg.planner.iterations,
@@ -410,7 +410,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
     )
     imagination_env = TransformedEnv(
-        DMWMImaginationEnv(agent.world_model, sample=cfg.actor_critic.imagination_sample),
+        DMWMImaginationEnv.from_world_model(
+            agent.world_model, train_env, sample=cfg.actor_critic.imagination_sample
+        ),
         LogicConsistency(
             agent.linn, reward_shaping=cfg.actor_critic.logic_reward_shaping if dmwm else 0.0
         ),

@@ -145,6 +145,24 @@ def test_wrong_latent_shapes_raise_value_error():
         env.reset(bad)
 
 
+def test_wrong_action_shape_raises_value_error():
+    env = DMWMImaginationEnv(make_world_model())
+    start = env.reset(make_starts(3))
+    with pytest.raises(ValueError, match=rf"'action' has shape \(3, {ACTION + 1}\), expected"):
+        env.step(start.set("action", torch.zeros(3, ACTION + 1)))
+
+
+def test_logic_consistency_refuses_a_linn_of_other_sizes():
+    wm = make_world_model()
+    sizes = {"logic_dim": 8, "embed_hidden": 16, "op_hidden": 8, "depth": 2}
+    env = logic_env(wm, LINN(wm.feature_dim, ACTION + 1, **sizes))
+    with pytest.raises(ValueError, match=f"the LINN expects {ACTION + 1}-dim actions"):
+        env.rollout(2, auto_reset=False, tensordict=make_starts(3))
+    env = logic_env(wm, LINN(wm.feature_dim + 1, ACTION, **sizes))
+    with pytest.raises(ValueError, match=f"the LINN expects {wm.feature_dim + 1}"):
+        env.rollout(2, auto_reset=False, tensordict=make_starts(3))
+
+
 # ---------------------------------------------------------------------- rollouts
 
 

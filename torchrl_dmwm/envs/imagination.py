@@ -109,8 +109,8 @@ class DMWMImaginationEnv(DreamerEnv):
         action_spec: the (bounded) action spec; defaults to ``Bounded(-1, 1, (action_dim,))``
             (DMC); :meth:`set_specs_from_env` takes it from a real env instead.
         device: device of the env and of the world model.
-        batch_size: nominal batch size of the specs; the env is not batch-locked, so it accepts
-            starts of any batch shape.
+        batch_size: batch size of the specs. Leave it ``None`` for starts of any batch shape
+            (the specs are then unbatched); a set batch size accepts starts of that shape only.
         decode: also write the decoded observation (``world_model.obs_key``: ``uint8`` pixels via
             ``postprocess_pixels``, or the float vector) at every step, e.g. for TorchRL's
             ``VideoRecorder``. Costly for pixels; off for training.
@@ -271,6 +271,11 @@ class DMWMImaginationEnv(DreamerEnv):
         if action is None:
             raise KeyError(f"{type(self).__name__}: the step input has no 'action'.")
         batch = tensordict.batch_size
+        if action.shape != (*batch, self.action_dim):
+            raise ValueError(
+                f"{type(self).__name__}: 'action' has shape {tuple(action.shape)}, expected "
+                f"{(*batch, self.action_dim)} (the batch size + the world model's action dim)."
+            )
         # TorchRL's GRUCell takes [N, ...] only: flatten any [B, T, ...] batch for the prior.
         flat = (-1,) if len(batch) != 1 else None
         if flat is not None:

@@ -334,6 +334,15 @@ class LogicConsistency(Transform):
             raise KeyError(f"LogicConsistency: the step's TensorDict has no entry {key!r}.")
         return value
 
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
+        action = action_spec.get("action", None)
+        if action is not None and action.shape[-1:] != (self.linn.action_dim,):
+            raise ValueError(
+                f"the env's actions have shape {tuple(action.shape)}, the LINN expects "
+                f"{self.linn.action_dim}-dim actions."
+            )
+        return action_spec
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for key in ("state", "belief"):
             if key not in observation_spec.keys():
