@@ -1,8 +1,8 @@
 """Typed configuration of ``dreamer_dmwm.py`` (Hydra structured configs).
 
 The defaults here are the paper's (Table 3); the presets in ``config/preset/`` switch many values
-at once: ``cpu`` (the default, a state-based run of 40-65 minutes on 2 CPU
-cores) and ``paper`` (pixels, Table 3). Every field can be overridden from the command line,
+at once: ``cpu`` (the default: state observations, 1380 gradient updates, see the README for
+measured wall times) and ``paper`` (pixels, Table 3). Every field can be overridden from the command line,
 e.g. ``python examples/dreamer_dmwm.py env=walker-walk algo=dreamer linn.depth=10``.
 """
 
@@ -119,7 +119,7 @@ class TrainConfig:
     collect_interval: int = 100  # gradient steps C between two collected episodes
     pretrain_updates: int = 0  # extra gradient steps on the seed episodes, once (Dreamer-v1)
     batch_size: int = 50  # B: slices per batch
-    batch_length: int = 50  # L: steps per slice (Table 3: 50; 64 in the paper preset)
+    batch_length: int = 50  # L: steps per slice (Dreamer-v1: 50; Table 3 and the paper preset: 64)
     imagination_horizon: int = 30  # H
     exploration_noise: float = 0.3
     replay_size: int = 1_000_000  # transitions kept

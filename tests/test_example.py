@@ -1,5 +1,6 @@
 """Smoke runs of examples/dreamer_dmwm.py (TorchRL's sota-implementation style)."""
 
+import importlib.util
 import json
 import math
 import re
@@ -260,7 +261,12 @@ def test_pixel_smoke_run(tmp_path):
     tiny = [a for a in TINY if not a.startswith("world_model.embedding_dim")]
     run([f"hydra.run.dir={run_dir}", *tiny, *pixels, "video=true"], tmp_path)
     check_run_dir(run_dir, "dmwm_ac")
-    videos = sorted((run_dir / "logs" / "videos" / "eval").glob("real_vs_imagined_*.pt"))
+    video_dir = run_dir / "logs" / "videos" / "eval"
+    if importlib.util.find_spec("torchcodec") is not None:  # the csv logger writes mp4 then
+        videos = sorted(video_dir.glob("real_vs_imagined_*.mp4"))
+        assert videos and videos[-1].stat().st_size > 0
+        return
+    videos = sorted(video_dir.glob("real_vs_imagined_*.pt"))
     assert videos, "video=true logs the real and imagined eval episode"
     video = torch.load(videos[-1])
     assert video.dtype == torch.uint8 and video.shape[0] == 1

@@ -1,6 +1,6 @@
 # @package _global_
-# The default: state observations, sized for about 40-50 minutes on 2 CPU cores (see the README for
-# the measured returns and wall times).
+# The default: state observations, 1380 gradient updates of ~0.95 s on 2 CPU cores (the README
+# has the measured returns and wall times).
 obs: state
 total_env_steps: 50000
 seed_episodes: 5

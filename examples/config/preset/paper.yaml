@@ -1,5 +1,6 @@
 # @package _global_
-# Table 3 of the paper (PlaNet / Dreamer-v1 configuration): pixels, B 50, L 64, H 30, alpha 30.
+# Table 3 of the paper (PlaNet / Dreamer-v1 configuration), every value spelled out: pixels,
+# B 50, L 64, H 30, alpha 30, S 5, C 100, exploration noise 0.3, replay 1e6, grad clip 100.
 obs: pixels
 total_env_steps: 1000000
 seed_episodes: 5
@@ -9,8 +10,34 @@ batch_length: 64
 imagination_horizon: 30
 exploration_noise: 0.3
 replay_size: 1000000
+grad_clip: 100.0
 eval_every: 10
 eval_episodes: 10
 checkpoint_every: 10
+world_model:
+  free_nats: 3.0
+  dyn_weight: 1.0
+  rep_weight: 1.0
+  lr: 1.0e-3
+  eps: 1.0e-4
 linn:
   depth: 30
+  logic_dim: 64
+  weight_decay: 1.0e-5
+  # The paper's SGD 1e-2 without negatives. On a run's posterior features LINN then collapsed to
+  # IMPLY = T (AUC 0.48 after 500 steps, benchmarks/linn_on_replay.py); the schema's default,
+  # `linn.optimizer=adam linn.negatives=4` (AUC 0.94), is the override to use instead.
+  optimizer: sgd
+  lr: 1.0e-2
+  negatives: 0
+actor_critic:
+  gamma: 0.99
+  lmbda: 0.95
+  actor_lr: 1.0e-4
+  value_lr: 1.0e-4
+  eps: 1.0e-4
+  entropy_weight: 0.0
+  replay_value_weight: 0.0
+feedback:
+  posterior: 1.0
+  imagination: 1.0

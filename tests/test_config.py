@@ -1,0 +1,52 @@
+"""The training script's presets compose to the values they promise (no run)."""
+
+import sys
+from pathlib import Path
+
+from hydra import compose, initialize_config_dir
+
+EXAMPLES = Path(__file__).parent.parent / "examples"
+sys.path.insert(0, str(EXAMPLES))
+
+from dmwm_config import register_configs  # noqa: E402
+
+register_configs()
+
+
+def composed(*overrides):
+    with initialize_config_dir(str(EXAMPLES / "config"), version_base=None):
+        return compose("config", overrides=list(overrides))
+
+
+def test_paper_preset_is_table_3():
+    cfg = composed("preset=paper")
+    general = {
+        "obs": "pixels",
+        "replay_size": 1_000_000,
+        "batch_size": 50,
+        "batch_length": 64,
+        "seed_episodes": 5,
+        "collect_interval": 100,
+        "exploration_noise": 0.3,
+        "imagination_horizon": 30,
+        "grad_clip": 100.0,
+    }
+    assert {k: cfg[k] for k in general} == general
+    wm, linn, ac = cfg.world_model, cfg.linn, cfg.actor_critic
+    assert (wm.free_nats, wm.lr, wm.eps, wm.dyn_weight, wm.rep_weight) == (3.0, 1e-3, 1e-4, 1, 1)
+    assert (linn.depth, linn.logic_dim, linn.weight_decay) == (30, 64, 1e-5)
+    assert (linn.optimizer, linn.lr, linn.negatives) == ("sgd", 1e-2, 0)
+    assert (ac.actor_lr, ac.value_lr, ac.eps, ac.gamma, ac.lmbda) == (1e-4, 1e-4, 1e-4, 0.99, 0.95)
+    assert (ac.entropy_weight, ac.replay_value_weight) == (0.0, 0.0)
+    assert (cfg.feedback.posterior, cfg.feedback.imagination) == (1.0, 1.0)
+
+
+def test_cpu_preset_is_the_default_and_overrides_apply():
+    cfg = composed()
+    assert (cfg.obs, cfg.total_env_steps, cfg.collect_interval, cfg.linn.depth) == (
+        "state",
+        50_000,
+        30,
+        10,
+    )
+    assert composed("collect_interval=100", "preset=cpu").collect_interval == 100
