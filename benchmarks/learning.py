@@ -5,7 +5,8 @@ time, each with one torch thread, into ``ROOT/<task>_<algo>_s<seed>``; then prin
 (task, algo) with the final evaluation return (mean ± std over seeds, each seed's value), the
 return at ``--at`` env steps, the consistency at H = 10 and the wall time. A finished run (with
 ``summary.json``) is read, not rerun; an interrupted one resumes from its checkpoint, so the
-command can simply be run again.
+command can simply be run again (one killed before its first checkpoint is renamed
+``<name>.aborted_<time>`` and started afresh).
 
     python benchmarks/learning.py --root runs/learning      # 2 tasks x 2 algos x 2 seeds
     python benchmarks/learning.py --root runs/learning --tasks cartpole-balance --seeds 0 1 2
@@ -37,6 +38,10 @@ def run_one(root: Path, task: str, algo: str, seed: int, extra: list[str]) -> Pa
     if (run_dir / "checkpoints" / "last.pt").is_file():
         args = [f"resume={run_dir}"]
     else:
+        if (run_dir / "replay").exists():  # killed before its first checkpoint: keep it aside
+            run_dir.rename(
+                run_dir.with_name(f"{run_dir.name}.aborted_{time.strftime('%Y%m%d-%H%M%S')}")
+            )
         args = [f"env={task}", f"algo={algo}", f"seed={seed}", f"hydra.run.dir={run_dir}", *extra]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE"}
     run_dir.mkdir(parents=True, exist_ok=True)
