@@ -2,7 +2,8 @@
 
 The defaults here are the paper's (Table 3); the presets in ``config/preset/`` switch many values
 at once: ``cpu`` (the default: state observations, 1380 gradient updates, see the README for
-measured wall times) and ``paper`` (pixels, Table 3). Every field can be overridden from the command line,
+measured wall times), ``cpu_long`` (the same with the paper's 100 updates per episode) and
+``paper`` (pixels, Table 3). Every field can be overridden from the command line,
 e.g. ``python examples/dreamer_dmwm.py env=walker-walk algo=dreamer linn.depth=10``.
 """
 

@@ -50,3 +50,10 @@ def test_cpu_preset_is_the_default_and_overrides_apply():
         10,
     )
     assert composed("collect_interval=100", "preset=cpu").collect_interval == 100
+
+
+def test_cpu_long_preset_is_the_cpu_preset_with_collect_interval_100():
+    cpu, long = composed("preset=cpu"), composed("preset=cpu_long")
+    assert long.collect_interval == 100 and cpu.collect_interval == 30
+    long.collect_interval = 30
+    assert long == cpu
