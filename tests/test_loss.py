@@ -84,18 +84,24 @@ class TestKeys:
 
     def test_set_keys_remaps_and_rejects_unknown(self):
         loss, *_ = make_loss()
-        loss.set_keys(reward=("extra", "true_reward"), action="act")
+        loss.set_keys(reward=("extra", "true_reward"))
         assert loss.tensor_keys.reward == ("extra", "true_reward")
         batch = make_batch()
         batch["next", "extra", "true_reward"] = batch["next", "reward"]
-        batch["act"] = batch["action"]
-        with pytest.raises(KeyError, match="act"):
-            loss(batch.exclude("act"))
-        # the world model itself reads "action": a remapped action key must exist for the loss
+        with pytest.raises(KeyError, match="true_reward"):
+            loss(batch.exclude(("next", "extra")))
         out = loss(batch)
         assert torch.isfinite(out["loss_model_reward"])
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="not an accepted tensordict key"):
             loss.set_keys(not_a_key="x")
+
+    @pytest.mark.parametrize("name", ["action", "state", "belief", "is_init", "observation"])
+    def test_set_keys_refuses_names_the_world_model_fixes(self, name):
+        loss, *_ = make_loss()
+        with pytest.raises(ValueError, match=f"'{name}': 'other'.*only reward, terminated can"):
+            loss.set_keys(**{name: "other"})
+        loss.set_keys(**{name: None})  # back to the world model's own name
+        assert getattr(loss.tensor_keys, name) == ("observation" if name == "observation" else name)
 
 
 class TestLossTerms:

@@ -24,6 +24,9 @@ from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 _LOGGER = logging.getLogger("torchrl_dmwm")
 
+# The caller's entries; every other tensor key is a name DMWMWorldModel reads or writes itself.
+RENAMABLE_KEYS = ("reward", "terminated")
+
 
 def _next(key: NestedKey) -> tuple:
     return ("next", *((key,) if isinstance(key, str) else unravel_key(key)))
@@ -118,6 +121,9 @@ class DMWMLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
         """Keys read from the input TensorDict; model outputs are read under ``"next"``.
+
+        Only ``reward`` and ``terminated`` (the caller's entries) can be renamed with
+        :meth:`set_keys`; the others are the names the world model reads and writes.
 
         Attributes:
             action (NestedKey): the action taken at each step. Defaults to ``"action"``.
@@ -229,6 +235,40 @@ class DMWMLoss(LossModule):
         self.set_keys(
             observation=obs, observation_target=f"{obs}_target", reco_observation=f"reco_{obs}"
         )
+
+    def _world_model_key(self, name: str) -> NestedKey:
+        """The name ``DMWMWorldModel`` (and its rollout) reads or writes for key ``name``."""
+        obs = self.world_model.obs_key
+        derived = {
+            "observation": obs,
+            "observation_target": f"{obs}_target",
+            "reco_observation": f"reco_{obs}",
+        }
+        return derived.get(name, self.default_keys.__dataclass_fields__[name].default)
+
+    def set_keys(self, **kwargs) -> None:
+        """Rename the caller's ``reward`` / ``terminated`` entries (TorchRL's ``set_keys``).
+
+        Every other key is a name the world model reads or writes itself, so it cannot be
+        renamed here.
+
+        Raises:
+            ValueError: renaming a key the world model fixes, or an unknown key.
+        """
+        fields = self.default_keys.__dataclass_fields__
+        fixed = {}
+        for name, value in kwargs.items():
+            if name in fields and name not in RENAMABLE_KEYS:
+                if value is None:
+                    kwargs[name] = value = self._world_model_key(name)
+                if value != self._world_model_key(name):
+                    fixed[name] = value
+        if fixed:
+            raise ValueError(
+                f"DMWMLoss.set_keys: {fixed} are names DMWMWorldModel reads or writes itself "
+                f"and cannot be renamed; only {', '.join(RENAMABLE_KEYS)} can."
+            )
+        super().set_keys(**kwargs)
 
     @property
     def uses_linn(self) -> bool:
