@@ -112,6 +112,15 @@ def test_set_specs_from_env_takes_action_spec():
         DMWMImaginationEnv(wm, action_spec=Bounded(-1.0, 1.0, (3,)))
 
 
+def test_env_device_is_the_world_models_and_a_different_one_is_refused():
+    wm = make_world_model()
+    assert DMWMImaginationEnv(wm).device == torch.device("cpu")
+    with pytest.raises(ValueError, match="is not the world model's"):
+        DMWMImaginationEnv(wm, device="meta")
+    # nothing of the shared world model was moved
+    assert {p.device.type for p in wm.parameters()} == {"cpu"}
+
+
 def test_terminate_from_continuation_head():
     env = DMWMImaginationEnv(make_world_model(continuation=True), terminate=True)
     data = env.rollout(

@@ -108,7 +108,8 @@ class DMWMImaginationEnv(DreamerEnv):
     Keyword Args:
         action_spec: the (bounded) action spec; defaults to ``Bounded(-1, 1, (action_dim,))``
             (DMC); :meth:`set_specs_from_env` takes it from a real env instead.
-        device: device of the env and of the world model.
+        device: device of the env; the world model's (the default) or an error, since the
+            prior and heads are shared with the world model, not copied.
         batch_size: batch size of the specs. Leave it ``None`` for starts of any batch shape
             (the specs are then unbatched); a set batch size accepts starts of that shape only.
         decode: also write the decoded observation (``world_model.obs_key``: ``uint8`` pixels via
@@ -135,7 +136,7 @@ class DMWMImaginationEnv(DreamerEnv):
         world_model: DMWMWorldModel,
         *,
         action_spec: TensorSpec | None = None,
-        device: DEVICE_TYPING = "cpu",
+        device: DEVICE_TYPING | None = None,
         batch_size: torch.Size | None = None,
         decode: bool = False,
         sample: bool = True,
@@ -146,6 +147,15 @@ class DMWMImaginationEnv(DreamerEnv):
                 f"DMWMImaginationEnv needs a DMWMWorldModel, got {type(world_model).__name__}; "
                 "for other world models use TorchRL's DreamerEnv."
             )
+        model_device = next(world_model.parameters()).device
+        requested = torch.device(device) if device is not None else model_device
+        if requested.type != model_device.type or requested.index not in (None, model_device.index):
+            # TorchRL's ModelBasedEnvBase would move the shared prior and heads in place
+            raise ValueError(
+                f"DMWMImaginationEnv: device {device} is not the world model's "
+                f"({model_device}); move the world model there first."
+            )
+        device = model_device
         if terminate and world_model.continue_net is None:
             raise ValueError(
                 "terminate=True needs a world model with a continuation head (continuation=True)."
