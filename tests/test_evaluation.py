@@ -33,6 +33,7 @@ from torchrl_dmwm.evaluation import (
     regulariser_satisfaction,
     stack_episodes,
 )
+from torchrl_dmwm.evaluation.metrics import _spread
 from torchrl_dmwm.evaluation.report import FIGURES, main
 from torchrl_dmwm.modules.observation import postprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
@@ -268,6 +269,12 @@ class TestMetrics:
         heatmap = logic_heatmap(agent, episodes, source=source)
         assert heatmap.shape == (DEPTH, DEPTH) and heatmap.dtype == torch.float32
         assert ((heatmap >= LOW) & (heatmap <= HIGH)).all()
+
+
+def test_window_indices_stay_on_the_episodes_device():
+    """The spread of window starts is built where the episode lengths live (no CPU tensors)."""
+    assert _spread(torch.tensor([5, 9], device="meta"), 3).device.type == "meta"
+    assert torch.equal(_spread(torch.tensor([5, 9]), 3), torch.tensor([[0, 2, 4], [0, 4, 8]]))
 
 
 def test_imagination_video():

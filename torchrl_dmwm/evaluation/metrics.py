@@ -93,7 +93,7 @@ def _check_episodes(episodes: TensorDictBase, name: str) -> None:
 def _spread(lengths: Tensor, count: int, *, low: int = 0, high_offset: int = 1) -> Tensor:
     """Evenly spaced indices in ``[low, length - high_offset]``, ``[E, count]``."""
     span = (lengths - high_offset - low).clamp_min(0).to(torch.float64)
-    frac = torch.linspace(0.0, 1.0, count, dtype=torch.float64)
+    frac = torch.linspace(0.0, 1.0, count, dtype=torch.float64, device=lengths.device)
     return (low + (span[:, None] * frac[None, :]).round()).long()
 
 
@@ -387,7 +387,7 @@ def open_loop_error(
     episodes, lengths = episodes[keep], lengths[keep]
     n_episodes = episodes.shape[0]
     if windows_per_episode == 1:
-        offsets = torch.zeros(n_episodes, 1, dtype=torch.long)
+        offsets = torch.zeros(n_episodes, 1, dtype=torch.long, device=lengths.device)
     else:
         offsets = _spread(lengths, windows_per_episode, high_offset=needed)
     filtered = int(offsets.max()) + context
@@ -399,7 +399,7 @@ def open_loop_error(
     action = episodes.get("action")
     observation = episodes.get(obs_key)
     reward = episodes.get(("next", "reward"))
-    rows = torch.arange(n_episodes)[:, None].expand_as(offsets).reshape(-1)
+    rows = torch.arange(n_episodes, device=offsets.device)[:, None].expand_as(offsets).reshape(-1)
     cols = (offsets + context).reshape(-1)
     obs_err, reward_err = [], []
     with _eval_mode(world_model):
