@@ -1,3 +1,4 @@
+import math
 import warnings
 
 import pytest
@@ -348,6 +349,19 @@ class TestTraining:
         changed = [n for n, p in loss.named_parameters() if not torch.equal(p, before[n])]
         assert any(n.startswith("world_model.") for n in changed)
         assert any(n.startswith("linn.") for n in changed)
+        # every parameter is re-drawn, each with its module's own init
+        assert set(changed) == set(before)
+        cross = linn.and_op.cross
+        assert cross.out.weight.abs().max() <= 1 / math.sqrt(cross.out.in_features * linn.logic_dim)
+
+    def test_reset_parameters_recursive_bilinear_cross(self):
+        wm = DMWMWorldModel((5,), 3, **SIZES)
+        linn = LINN(wm.feature_dim, 3, logic_dim=8, depth=2, cross="bilinear")
+        loss = DMWMLoss(wm, linn)
+        kernel = linn.and_op.cross.weight
+        before = kernel.clone()
+        loss.reset_parameters_recursive()
+        assert not torch.equal(kernel, before) and kernel.abs().max() <= 1 / 8
 
     def test_optimizers_route_groups(self):
         loss, wm, linn, actor = make_loss()

@@ -101,8 +101,12 @@ class BilinearCross(nn.Module):
     def __init__(self, dim: int):
         super().__init__()
         self.dim = dim
-        # Small start (bound 1/d): the operator begins close to its MLP part.
-        self.weight = nn.Parameter(torch.empty(dim, dim, dim).uniform_(-1 / dim, 1 / dim))
+        self.weight = nn.Parameter(torch.empty(dim, dim, dim))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Small start (bound 1/d): the operator begins close to its MLP part."""
+        nn.init.uniform_(self.weight, -1 / self.dim, 1 / self.dim)
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         """Cross term of two broadcast-compatible ``[..., d]`` tensors."""
@@ -127,7 +131,15 @@ class LowRankCross(nn.Module):
         self.left = nn.Linear(dim, rank, bias=False)
         self.right = nn.Linear(dim, rank, bias=False)
         self.out = nn.Linear(rank, dim, bias=False)
-        nn.init.uniform_(self.out.weight, -1 / math.sqrt(rank * dim), 1 / math.sqrt(rank * dim))
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """``P`` small (bound ``1/sqrt(r d)``); ``U`` and ``V`` keep ``nn.Linear``'s init.
+
+        Call it after ``self.out.reset_parameters()`` when resetting the whole module tree.
+        """
+        bound = 1 / math.sqrt(self.out.in_features * self.out.out_features)
+        nn.init.uniform_(self.out.weight, -bound, bound)
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         """Cross term of two broadcast-compatible ``[..., d]`` tensors."""

@@ -33,7 +33,8 @@ def _next(key: NestedKey) -> tuple:
 
 
 def _reset_module(module: nn.Module) -> None:
-    for sub in module.modules():
+    # descendants first, so that a parent's own init (e.g. LowRankCross's small P) comes last
+    for sub in reversed(list(module.modules())):
         if sub is not module and hasattr(sub, "reset_parameters"):
             sub.reset_parameters()
 
