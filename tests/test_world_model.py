@@ -193,6 +193,20 @@ class TestWorldModel:
         out_c = wm_a(td.clone())
         assert not torch.equal(out_a["next", "state"], out_c["next", "state"])
 
+    @pytest.mark.parametrize("shape", [(2, 3), ()])
+    def test_any_leading_batch_shape_equals_the_flat_batch(self, shape):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        n = max(1, int(torch.tensor(shape).prod()))
+        flat = vector_batch(batch=n)
+        nested = flat.clone().reshape(*shape, 6)
+        torch.manual_seed(3)
+        out_flat = wm(flat)
+        torch.manual_seed(3)
+        out_nested = wm(nested)
+        assert out_nested.batch_size == (*shape, 6)
+        for key in [("next", "state"), ("next", "belief"), ("next", "prior_mean")]:
+            assert torch.equal(out_nested[key].reshape(out_flat[key].shape), out_flat[key]), key
+
     def test_missing_key_and_wrong_shape_raise(self):
         wm = DMWMWorldModel((5,), 2, **SIZES)
         td = vector_batch()

@@ -75,6 +75,12 @@ class RSSMPosteriorRollout(TensorDictModuleBase):
         name = type(self).__name__
         if tensordict.ndim < 1:
             raise ValueError(f"{name}: expected a TensorDict with a time dimension, got batch [].")
+        if tensordict.ndim != 2:  # TorchRL's GRUCell takes [N, ...]: run on [prod(batch), T]
+            flat = self.forward(tensordict.reshape(-1, tensordict.shape[-1]))
+            for key in self.out_keys:
+                value = flat.get(key)
+                tensordict.set(key, value.reshape(*tensordict.shape, *value.shape[2:]))
+            return tensordict
         action = _require(tensordict, "action", name)
         embedding = _require(tensordict, ("next", "encoded_latents"), name)
         reset = None
