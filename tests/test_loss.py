@@ -333,6 +333,13 @@ class TestBadInput:
             loss(batch)
         assert all(torch.equal(a, b) for a, b in zip(before, wm.parameters(), strict=True))
 
+    def test_non_finite_world_model_raises_floating_point_error(self):
+        loss, wm, *_ = make_loss()
+        with torch.no_grad():
+            wm.posterior.obs_rnn_to_post_projector[0].weight[0, 0] = float("nan")
+        with pytest.raises(FloatingPointError, match="posterior features are non-finite"):
+            loss(make_batch())
+
     def test_mismatched_linn_raises(self):
         wm = DMWMWorldModel((5,), 2, **SIZES)
         with pytest.raises(ValueError, match="features"):

@@ -100,8 +100,9 @@ class DMWMLoss(LossModule):
         actor: actor reading ``"state"`` / ``"belief"`` and writing ``"action"``; needed for the
             imagination feedback.
         check_finite: raise ``ValueError`` on a batch with non-finite entries and
-            ``FloatingPointError`` on a non-finite loss, instead of letting NaN reach the
-            parameters.
+            ``FloatingPointError`` on non-finite world-model features or a non-finite loss,
+            instead of letting NaN reach the parameters. (LINN checks its own inputs unless
+            its ``check_finite`` is off.)
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -309,6 +310,11 @@ class DMWMLoss(LossModule):
         out.update(self._model_losses(data, true_reward))
         if self.uses_linn:
             features = data.get(_next(keys.features))
+            if self.check_finite and not torch.isfinite(features).all():
+                raise FloatingPointError(
+                    "DMWMLoss: the world model's posterior features are non-finite on a finite "
+                    "batch (its parameters hold nan / inf)."
+                )
             actions = data.get(keys.action)[..., 1:, :]
             out.update(self._logic_losses(features, actions))
         if self.actor is not None and self.feedback_imagination_weight != 0:
