@@ -381,7 +381,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             optim_steps=cfg.planner.iterations,
             init_std=cfg.planner.init_std,
             gamma=cfg.actor_critic.gamma,
-            value=agent.value.module if cfg.planner.value_bootstrap else None,
+            value=agent.value if cfg.planner.value_bootstrap else None,
         )
     policy = make_policy(
         agent.world_model,

@@ -93,3 +93,24 @@ class TestGradMPC:
             rollout = env.rollout(4, policy)
         assert rollout["action"].shape == (4, 1)
         assert (rollout["belief"][1:].abs().sum(-1) > 0).all()
+
+
+def test_value_bootstrap_accepts_the_value_operator_or_its_mlp():
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_dmwm.modules.actor_critic import make_value
+
+    value = make_value(state_dim=4, belief_dim=16, num_cells=8)
+    with torch.no_grad():
+        value.module[-1].bias.fill_(5.0)  # a value large enough to show in the return
+    env = DMWMImaginationEnv(DMWMWorldModel((5,), 1, **SIZES))
+    td, plan = starts(2), torch.zeros(2, 5, 1)
+    returns = {}
+    for name, v in (("operator", value), ("mlp", value.module), ("none", None)):
+        planner = GradMPCPlanner(env, planning_horizon=5, num_candidates=8, value=v)
+        returns[name] = planner.imagined_return(td["state"], td["belief"], plan)
+    torch.testing.assert_close(returns["operator"], returns["mlp"])
+    assert (returns["operator"] > returns["none"] + 1).all()  # gamma^H * ~5 added
+    wrong = TensorDictModule(value.module, in_keys=["belief", "state"], out_keys=["v"])
+    with pytest.raises(ValueError, match="must read \\['state', 'belief'\\]"):
+        make_planner(value=wrong)

@@ -13,7 +13,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules.planners import MPCPlannerBase
 
@@ -39,8 +40,9 @@ class GradMPCPlanner(MPCPlannerBase):
         step_sizes: step sizes of ``I`` equal stages of the iterations (Table 3).
         init_std: std of the candidates around the warm-start mean.
         gamma: discount of the imagined return.
-        value: optional ``nn.Module`` ``v(state, belief)`` (e.g. the actor-critic's value MLP)
-            added as ``gamma^H v(s_H)``.
+        value: optional value ``v(state, belief) -> [..., 1]`` added as ``gamma^H v(s_H)``: the
+            ``ValueOperator`` of :func:`~torchrl_dmwm.modules.make_value` or its MLP (any
+            ``nn.Module`` called with ``(state, belief)``; TorchRL's ``MLP`` concatenates them).
         warm_start: sample around the previous plan shifted by one step; the plan is dropped
             where ``"is_init"`` is set and whenever the batch shape changes.
         action_key: where the action is written.
@@ -80,6 +82,13 @@ class GradMPCPlanner(MPCPlannerBase):
         self.step_sizes = tuple(float(s) for s in step_sizes)
         self.init_std = init_std
         self.gamma = gamma
+        if isinstance(value, TensorDictModule):
+            if [unravel_key(k) for k in value.in_keys] != ["state", "belief"]:
+                raise ValueError(
+                    f"GradMPCPlanner: the value must read ['state', 'belief'], got in_keys "
+                    f"{value.in_keys}."
+                )
+            value = value.module
         self.value = value
         self.warm_start = warm_start
         self._plan: torch.Tensor | None = None
@@ -109,7 +118,7 @@ class GradMPCPlanner(MPCPlannerBase):
             total = total + discount * reward_net(torch.cat([state, belief], -1)).squeeze(-1)
             discount *= self.gamma
         if self.value is not None:
-            total = total + discount * self.value(torch.cat([state, belief], -1)).squeeze(-1)
+            total = total + discount * self.value(state, belief).squeeze(-1)
         return total.reshape(batch)
 
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
