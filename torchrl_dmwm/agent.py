@@ -101,13 +101,21 @@ class DMWMAgent(nn.Module):
 
     @classmethod
     def from_checkpoint(cls, checkpoint: dict | str | Path) -> DMWMAgent:
-        """Rebuild an agent from :meth:`checkpoint`'s dict or a file holding it (key ``agent``).
+        """Rebuild an agent from :meth:`checkpoint`'s dict or a file holding it.
+
+        The file is ``torch.save(agent.checkpoint(), path)`` or the training script's
+        ``checkpoints/last.pt`` (the agent under key ``"agent"``).
 
         Raises:
-            ValueError: if the checkpoint was written by an incompatible version.
+            ValueError: if the checkpoint was written by an incompatible version, or the file
+                holds no agent.
         """
         if not isinstance(checkpoint, dict):
-            checkpoint = torch.load(checkpoint, map_location="cpu", weights_only=False)["agent"]
+            path = checkpoint
+            checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+            checkpoint = checkpoint.get("agent", checkpoint) if isinstance(checkpoint, dict) else {}
+            if "init_kwargs" not in checkpoint:
+                raise ValueError(f"{path} holds no DMWMAgent checkpoint.")
         if checkpoint.get("version") != CHECKPOINT_VERSION:
             raise ValueError(
                 f"agent checkpoint version {checkpoint.get('version')!r} is not supported "

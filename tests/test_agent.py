@@ -1,0 +1,42 @@
+"""DMWMAgent checkpoints round-trip from a dict and from files."""
+
+import pytest
+import torch
+
+from torchrl_dmwm.agent import DMWMAgent
+
+SIZES = {
+    "world_model": {"belief_dim": 16, "state_dim": 4, "hidden_dim": 16, "embedding_dim": 16},
+    "linn": {"logic_dim": 8, "depth": 2},
+    "actor": {"num_cells": 8},
+    "value": {"num_cells": 8},
+}
+
+
+def same_weights(a: DMWMAgent, b: DMWMAgent) -> bool:
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+@pytest.fixture
+def agent():
+    return DMWMAgent((5,), [-2.0], [2.0], **SIZES)
+
+
+def test_round_trip_from_the_dict_and_both_file_layouts(agent, tmp_path):
+    assert same_weights(DMWMAgent.from_checkpoint(agent.checkpoint()), agent)
+    torch.save(agent.checkpoint(), tmp_path / "agent.pt")
+    torch.save({"agent": agent.checkpoint(), "step": 3}, tmp_path / "last.pt")
+    for name in ("agent.pt", "last.pt"):
+        rebuilt = DMWMAgent.from_checkpoint(tmp_path / name)
+        assert same_weights(rebuilt, agent), name
+        assert torch.equal(rebuilt.action_spec.space.high, torch.tensor([2.0]))
+
+
+def test_a_file_without_an_agent_or_of_another_version_is_refused(agent, tmp_path):
+    torch.save({"step": 3}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="holds no DMWMAgent checkpoint"):
+        DMWMAgent.from_checkpoint(tmp_path / "other.pt")
+    old = {**agent.checkpoint(), "version": 0}
+    with pytest.raises(ValueError, match="version 0 is not supported"):
+        DMWMAgent.from_checkpoint(old)
