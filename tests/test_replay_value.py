@@ -79,7 +79,12 @@ def test_gradient_reaches_the_value_only_and_fits_the_returns():
 
 def test_bad_batches_are_named():
     value = make_value(state_dim=4, belief_dim=16, num_cells=16)
-    with pytest.raises(KeyError, match="reward"):
-        replay_value_loss(value, replay_batch().exclude(("next", "reward")), gamma=0.9, lmbda=0.9)
+    for key, hint in (
+        ("reward", "store the env's"),
+        ("done", "store the env's"),
+        ("state", "run the"),
+    ):
+        with pytest.raises(KeyError, match=f"no \\('next', '{key}'\\) entry; {hint}"):
+            replay_value_loss(value, replay_batch().exclude(("next", key)), gamma=0.9, lmbda=0.9)
     with pytest.raises(ValueError, match="L >= 2"):
         replay_value_loss(value, replay_batch(length=1), gamma=0.9, lmbda=0.9)

@@ -624,7 +624,7 @@ def logic_heatmap(
         features, actions = posterior_transitions(agent.world_model, episodes)
         if features.shape[-2] < depth + 1:
             raise ValueError(
-                f"logic_heatmap(source='posterior') needs episodes of at least {depth + 2} steps."
+                f"logic_heatmap(source='posterior') needs episodes of at least {depth + 1} steps."
             )
         features, actions = features[:, -(depth + 1) :], actions[:, -depth:]
     else:

@@ -49,11 +49,17 @@ def replay_value_loss(
             f"replay_value_loss needs a [..., L] replay batch with L >= 2, got {batch.shape}."
         )
     nxt = batch.get("next")
-    missing = [k for k in ("state", "belief", "reward", "done") if k not in nxt.keys()]
+    missing = [k for k in ("state", "belief") if k not in nxt.keys()]
     if missing:
         raise KeyError(
             f"replay_value_loss: the batch has no ('next', {missing[0]!r}) entry; run the "
             "world-model loss on it first (it writes the posterior states)."
+        )
+    missing = [k for k in ("reward", "done") if k not in nxt.keys()]
+    if missing:
+        raise KeyError(
+            f"replay_value_loss: the batch has no ('next', {missing[0]!r}) entry; store the "
+            "env's reward and done flags in the replay buffer."
         )
     states = nxt.select(*value.in_keys).detach()
     values = value(states).get(value_key)
