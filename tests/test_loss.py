@@ -449,3 +449,11 @@ class TestTraining:
         # logic 4.07 -> 2.50, logic_reg 0.53 -> 0.47, feedback 0.67 -> 0.38 / 4.07 -> 2.50
         for key in first:
             assert last[key] < first[key], (key, first[key], last[key])
+
+
+def test_every_loss_term_is_float32_under_bf16_autocast():
+    loss, *_ = make_loss()
+    with torch.autocast("cpu", torch.bfloat16):
+        out = loss(make_batch())
+    dtypes = {k: v.dtype for k, v in out.items() if k.startswith("loss_") or k == "kl"}
+    assert set(dtypes.values()) == {torch.float32}, dtypes

@@ -361,8 +361,11 @@ class DMWMLoss(LossModule):
 
     def _model_losses(self, data: TensorDictBase, true_reward: torch.Tensor) -> dict:
         keys = self.tensor_keys
-        prior = Normal(data.get(_next(keys.prior_mean)), data.get(_next(keys.prior_std)))
-        post = Normal(data.get(_next(keys.posterior_mean)), data.get(_next(keys.posterior_std)))
+        # the KL in float32 also under bf16 autocast (log-ratios of small scales)
+        prior = Normal(*(data.get(_next(k)).float() for k in (keys.prior_mean, keys.prior_std)))
+        post = Normal(
+            *(data.get(_next(k)).float() for k in (keys.posterior_mean, keys.posterior_std))
+        )
         prior_sg = Normal(prior.loc.detach(), prior.scale.detach())
         post_sg = Normal(post.loc.detach(), post.scale.detach())
         kl_dyn = kl_divergence(post_sg, prior).sum(-1)
