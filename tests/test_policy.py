@@ -36,10 +36,18 @@ class TestPolicy:
         assert (belief[~is_init].abs().sum(-1) > 0).all()
         # the carried belief is the policy's next belief inside an episode
         torch.testing.assert_close(data["next", "belief"][:4], belief[1:5])
-        # the next belief is computed from the action actually executed (noise included)
+        # the next belief is computed from the action actually executed (noise included), from
+        # z = 0 at an episode's first step
+        carried = data["state"] * (~data["is_init"]).float()
         with torch.no_grad():
-            expected = wm.prior(data["state"], data["belief"], data["action"])[3]
+            expected = wm.prior(carried, data["belief"], data["action"])[3]
         torch.testing.assert_close(data["next", "belief"], expected)
+        # ... so the world model's training rollout computes the same belief after a_0
+        episode = data[:5].clone()
+        episode["next", "reward"] = episode["next", "reward"].float()
+        with torch.no_grad():
+            trained = wm(episode.unsqueeze(0))
+        torch.testing.assert_close(trained["next", "belief"][0, 0], data["next", "belief"][0])
         # nothing heavy is stored
         assert "encoded_latents" not in data.keys()
         assert data["action"].abs().max() <= 2.0  # Pendulum bounds

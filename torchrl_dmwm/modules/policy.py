@@ -4,8 +4,9 @@ At every env step the policy embeds the new observation, updates the posterior
 ``q(z_t | h_t, o_t)`` from the belief carried over (which already holds the previous action),
 acts, adds Gaussian exploration noise (``ExplorationType.RANDOM`` only), projects the action
 onto the action spec, and computes the next belief ``h_{t+1} = f(h_t, z_t, a_t)`` from the
-action actually executed. The recurrent ``"state"`` / ``"belief"`` are declared with a
-``TensorDictPrimer`` (zeros), so TorchRL collectors reset them at every episode start.
+action actually executed (with ``z_t = 0`` at an episode's first step, as in training). The
+recurrent ``"state"`` / ``"belief"`` are declared with a ``TensorDictPrimer`` (zeros), so TorchRL
+collectors reset them at every episode start.
 
 The stored root ``"state"`` / ``"belief"`` of step ``t`` are the posterior at ``o_t``: the layout
 TorchRL's Dreamer world model and ``DreamerActorLoss`` expect.
@@ -14,7 +15,8 @@ TorchRL's Dreamer world model and ``DreamerActorLoss`` expect.
 from __future__ import annotations
 
 import torch
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import TensorSpec, Unbounded
 from torchrl.envs import TensorDictPrimer
@@ -55,15 +57,28 @@ class _PosteriorFilter(nn.Module):
         return sample
 
 
-class _NextBelief(nn.Module):
-    """Belief after the executed action: ``h_{t+1} = f(h_t, z_t, a_t)`` (Eq. 1)."""
+class _NextBelief(TensorDictModuleBase):
+    """Belief after the executed action: ``h_{t+1} = f(h_t, z_t, a_t)`` (Eq. 1).
+
+    Where ``"is_init"`` is set (an episode's first step) ``z_t`` is taken as 0, as the world
+    model's training rollout does: it zeroes the carried state there and never encodes the reset
+    observation, so the belief after the first action is ``f(0, 0, a_0)`` in both.
+    """
 
     def __init__(self, prior: nn.Module):
         super().__init__()
         self.prior = prior
+        self.in_keys = ["state", "belief", "action"]
+        self.out_keys = [("next", "belief")]
 
-    def forward(self, state, belief, action) -> torch.Tensor:
-        return self.prior(state, belief, action)[3]
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get("state")
+        is_init = tensordict.get("is_init", None)
+        if is_init is not None:
+            state = state * (~is_init).to(state.dtype)
+        belief = self.prior(state, tensordict.get("belief"), tensordict.get("action"))[3]
+        tensordict.set(("next", "belief"), belief)
+        return tensordict
 
 
 class DMWMPolicy(TensorDictSequential):
@@ -113,13 +128,7 @@ class DMWMPolicy(TensorDictSequential):
                     std=exploration_noise,
                 )
             )
-        modules.append(
-            TensorDictModule(
-                _NextBelief(world_model.prior),
-                in_keys=["state", "belief", "action"],
-                out_keys=[("next", "belief")],
-            )
-        )
+        modules.append(_NextBelief(world_model.prior))
         # Keep only what a replay buffer needs; the embedding and the actor's loc/scale are dropped.
         super().__init__(*modules, selected_out_keys=["state", "action", ("next", "belief")])
         self.state_dim = world_model.state_dim
