@@ -114,3 +114,10 @@ def test_value_bootstrap_accepts_the_value_operator_or_its_mlp():
     wrong = TensorDictModule(value.module, in_keys=["belief", "state"], out_keys=["v"])
     with pytest.raises(ValueError, match="must read \\['state', 'belief'\\]"):
         make_planner(value=wrong)
+
+
+def test_an_imagination_env_with_a_batch_size_plans_within_its_bounds():
+    env = DMWMImaginationEnv(DMWMWorldModel((5,), 1, **SIZES), batch_size=torch.Size([3]))
+    planner = GradMPCPlanner(env, planning_horizon=4, num_candidates=8, optim_steps=2)
+    action = planner(starts(3))["action"]
+    assert action.shape == (3, 1) and action.abs().max() <= 1

@@ -127,7 +127,7 @@ class GradMPCPlanner(MPCPlannerBase):
             if tensordict.get(key, None) is None:
                 raise KeyError(f"GradMPCPlanner: the input TensorDict has no entry {key!r}.")
         batch = tensordict.batch_size
-        spec = self.action_spec
+        spec = self.env.action_spec_unbatched  # [A] bounds, whatever the env's batch size
         low, high = spec.space.low, spec.space.high
         shape = (*batch, self.num_candidates, self.planning_horizon, *spec.shape[-1:])
         mean = torch.zeros(*batch, 1, *shape[-2:], device=low.device)
