@@ -236,9 +236,16 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
 
 
 def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer):
-    """Write ``checkpoints/last.pt`` atomically, then refresh the replay buffer's state."""
+    """Refresh the replay buffer's state on disk, then write ``checkpoints/last.pt`` atomically.
+
+    The replay data (memmaps) is written in place as it is collected; its small metadata files
+    (length, cursor, ...) are also kept in ``last.pt`` and restored from it on resume, so a kill
+    while TorchRL rewrites them leaves the last checkpoint whole.
+    """
     path = run_dir / CHECKPOINT
     path.parent.mkdir(parents=True, exist_ok=True)
+    replay_dir = run_dir / "replay"
+    replay_buffer.dumps(replay_dir)
     state = {
         "agent": agent.checkpoint(),
         "env": {
@@ -257,11 +264,15 @@ def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, 
             "random": random.getstate(),
         },
         "config": OmegaConf.to_container(cfg, resolve=True),
+        "replay_metadata": {
+            str(p.relative_to(replay_dir)): p.read_bytes()
+            for p in replay_dir.rglob("*")
+            if p.is_file() and p.suffix != ".memmap"
+        },
     }
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)  # a crash mid-write never leaves a broken last.pt
-    replay_buffer.dumps(run_dir / "replay")
 
 
 def write_summary(run_dir, cfg, counters, eval_history, wall_time):
@@ -454,6 +465,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         torch.set_rng_state(state["rng"]["torch"])
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["random"])
+        # checkpoints of earlier versions hold no replay metadata: theirs is on disk only
+        for name, content in state.get("replay_metadata", {}).items():
+            (run_dir / "replay" / name).write_bytes(content)
         replay_buffer.loads(run_dir / "replay")
         # a run killed between checkpoints has logged rows past its checkpoint
         logs = run_dir / "logs"

@@ -117,6 +117,8 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     rows_before = len(kl_log.read_text().splitlines())
     with kl_log.open("a") as file:
         file.write(f"{summary['env_steps'] + 10_000},123.0\n")
+    # ... and while TorchRL rewrote the replay buffer's metadata (last.pt keeps a copy)
+    (run_dir / "replay" / "storage" / "storage_metadata.json").write_text('{"_len"')
     # resume: one more iteration, counters continue, replay data reattached
     run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
     resumed = json.loads((run_dir / "summary.json").read_text())
