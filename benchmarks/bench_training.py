@@ -17,7 +17,8 @@ machine: unlike the update benchmarks, the loops are not interleaved):
   (``benchmarks/torchrl_reference.py``).
 
 The script runs ``algo=dreamer`` (same work as TorchRL's loop plus LINN trained on the side) and
-``algo=dmwm_ac`` (plus both S2 → S1 feedback terms); fp32 unless ``--bf16``.
+``algo=dmwm_ac`` (plus both S2 → S1 feedback terms at the paper's weight 1, as when the README's
+numbers were measured; the cpu preset now has 0.1 / 0); fp32 unless ``--bf16``.
 
     python benchmarks/bench_training.py --iterations 3 --collect-interval 5
 """
@@ -161,6 +162,8 @@ def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> list[floa
         "progress=false",
         f"bf16={str(args.bf16).lower()}",
     ]
+    if algo == "dmwm_ac":  # the paper's DMWM-AC: both feedback terms (the cpu preset has 0.1 / 0)
+        overrides += ["feedback.posterior=1", "feedback.imagination=1"]
     env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads())}
     subprocess.run(
         [sys.executable, str(ROOT / "examples" / "dreamer_dmwm.py"), *overrides],
