@@ -1,10 +1,12 @@
 """Typed configuration of ``dreamer_dmwm.py`` (Hydra structured configs).
 
-The defaults here are the paper's (Table 3); the presets in ``config/preset/`` switch many values
-at once: ``cpu`` (the default: state observations, 1380 gradient updates, see the README for
-measured wall times), ``cpu_long`` (the same with the paper's 100 updates per episode) and
-``paper`` (pixels, Table 3). Every field can be overridden from the command line,
-e.g. ``python examples/dreamer_dmwm.py env=walker-walk algo=dreamer linn.depth=10``.
+The defaults here are the paper's (Table 3) where no comment says otherwise (LINN's optimiser and
+negatives, L 50, 5 eval episodes); ``preset=paper`` is Table 3 throughout. The presets in
+``config/preset/`` switch many values at once: ``cpu`` (the default: state observations, 1380
+gradient updates, see the README for measured wall times), ``cpu_long`` (the same with the
+paper's 100 updates per episode) and ``paper`` (pixels, Table 3). Every field can be overridden
+from the command line, e.g.
+``python examples/dreamer_dmwm.py env=walker-walk algo=dreamer linn.depth=10``.
 """
 
 from __future__ import annotations
