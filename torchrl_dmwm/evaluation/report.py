@@ -29,8 +29,8 @@ Runs are grouped by env (and observation type), algo, ``imagination_horizon`` an
   (``return_vs_imagination_horizon.png``) and vs ``α`` (``return_vs_linn_depth.png``).
 
 Sweeps (the paper's ablations) with the example script and Hydra's multirun (``-m``); every
-combination becomes one run directory (Hydra's default: ``multirun/<date>/<time>/<job>``), run
-one after the other::
+combination becomes one run directory (``multirun/<date-time>/<job>_<overrides>``, the script's
+``hydra.sweep`` setting), run one after the other::
 
     # DMWM-AC against the Dreamer baseline, 3 seeds (Figures 4-5, Table 2)
     python examples/dreamer_dmwm.py -m env=cartpole-swingup seed=0,1,2 algo=dmwm_ac,dreamer
