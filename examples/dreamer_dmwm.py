@@ -48,7 +48,7 @@ from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimato
 from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from dmwm_config import register_configs  # noqa: E402
+from dmwm_config import TrainConfig, register_configs  # noqa: E402
 
 from torchrl_dmwm import (  # noqa: E402
     DMWMAgent,
@@ -341,7 +341,8 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
                 f"fixes the rest; got {' '.join(fixed)}."
             )
         state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
-        saved = OmegaConf.create(state["config"])
+        # onto the schema: fields added since the checkpoint was written take their defaults
+        saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
         for key in RESUME_OVERRIDES:
             saved[key] = cfg[key] if key != "resume" else str(run_dir)
         env_steps, updates = state["counters"]["env_steps"], state["counters"]["updates"]

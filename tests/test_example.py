@@ -119,6 +119,11 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
         file.write(f"{summary['env_steps'] + 10_000},123.0\n")
     # ... and while TorchRL rewrote the replay buffer's metadata (last.pt keeps a copy)
     (run_dir / "replay" / "storage" / "storage_metadata.json").write_text('{"_len"')
+    # ... by a version of the script without a config field added since (schema default on resume)
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    old = torch.load(ckpt_path, weights_only=False)
+    del old["config"]["actor_critic"]["logic_reward_shaping"]
+    torch.save(old, ckpt_path)
     # resume: one more iteration, counters continue, replay data reattached
     run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
     resumed = json.loads((run_dir / "summary.json").read_text())
