@@ -121,3 +121,15 @@ def test_an_imagination_env_with_a_batch_size_plans_within_its_bounds():
     planner = GradMPCPlanner(env, planning_horizon=4, num_candidates=8, optim_steps=2)
     action = planner(starts(3))["action"]
     assert action.shape == (3, 1) and action.abs().max() <= 1
+
+
+def test_plans_under_inference_mode_as_under_no_grad():
+    planner, _ = make_planner(warm_start=False)
+    td = starts(2)
+    torch.manual_seed(5)
+    with torch.no_grad():
+        expected = planner(td.clone())["action"]
+    torch.manual_seed(5)
+    with torch.inference_mode():
+        action = planner(td.clone())["action"]
+    torch.testing.assert_close(action, expected)

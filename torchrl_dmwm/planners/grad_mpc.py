@@ -142,7 +142,10 @@ class GradMPCPlanner(MPCPlannerBase):
         candidates = (mean + self.init_std * torch.randn(shape, device=low.device)).clamp(low, high)
         state = tensordict.get("state").unsqueeze(-2).expand(*shape[:-2], -1)
         belief = tensordict.get("belief").unsqueeze(-2).expand(*shape[:-2], -1)
-        with torch.enable_grad():
+        inference = torch.is_inference_mode_enabled()
+        with torch.inference_mode(False), torch.enable_grad():
+            if inference:  # inference tensors cannot enter autograd: plan on normal copies
+                candidates, state, belief = candidates.clone(), state.clone(), belief.clone()
             for iteration in range(self.optim_steps):
                 candidates = candidates.detach().requires_grad_(True)
                 returns = self.imagined_return(state, belief, candidates)
