@@ -233,10 +233,8 @@ class DMWMLoss(LossModule):
                 "DMWMLoss: no actor given, so loss_feedback_imagination is skipped; pass "
                 "actor=... to train the transition model on imagined rollouts (Algorithm 1)."
             )
-        obs = world_model.obs_key
-        self.set_keys(
-            observation=obs, observation_target=f"{obs}_target", reco_observation=f"reco_{obs}"
-        )
+        observation_keys = ("observation", "observation_target", "reco_observation")
+        self.set_keys(**{name: self._world_model_key(name) for name in observation_keys})
 
     def _world_model_key(self, name: str) -> NestedKey:
         """The name ``DMWMWorldModel`` (and its rollout) reads or writes for key ``name``."""
