@@ -11,8 +11,9 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
+from torchrl_dmwm import GradMPCPlanner
 from torchrl_dmwm.agent import DMWMAgent
-from torchrl_dmwm.envs import make_env
+from torchrl_dmwm.envs import DMWMImaginationEnv, make_env
 from torchrl_dmwm.evaluation import (
     EVALUATION_FILE,
     HEATMAP_FILE,
@@ -35,6 +36,7 @@ from torchrl_dmwm.evaluation import (
 )
 from torchrl_dmwm.evaluation.metrics import _spread
 from torchrl_dmwm.evaluation.report import FIGURES, main
+from torchrl_dmwm.evaluation.runs import play_checkpoint
 from torchrl_dmwm.modules.observation import postprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
@@ -380,6 +382,25 @@ class TestRuns:
         np.testing.assert_array_equal(cached["heatmap"], result["heatmap"])
         evaluate_run(run, **kwargs, force=True)
         assert (run / EVALUATION_FILE).stat().st_mtime_ns != mtime
+
+    def test_play_checkpoint_acts_with_the_given_module(self, tmp_path):
+        run = make_run(tmp_path, "dmwm_ac", 0)
+        checkpoint = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
+        _, by_actor = play_checkpoint(checkpoint, 1, seed=3)
+
+        def planner(agent, env):
+            imagination = DMWMImaginationEnv.from_world_model(agent.world_model, env)
+            return GradMPCPlanner(
+                imagination, planning_horizon=2, num_candidates=4, optim_steps=1, value=agent.value
+            )
+
+        torch.manual_seed(0)
+        _, by_planner = play_checkpoint(checkpoint, 1, seed=3, acting=planner)
+        assert by_planner["mask"].sum() == by_actor["mask"].sum() == STEPS
+        actions = by_planner["action"][by_planner["mask"]]
+        assert actions.abs().max() <= 1 and not torch.allclose(actions, by_actor["action"][0])
+        # the same env seed: the first observation is shared, the actions are the planner's
+        assert torch.equal(by_planner["observation"][0, 0], by_actor["observation"][0, 0])
 
     def test_find_runs_searches_sweep_dirs(self, tmp_path):
         a = make_run(

@@ -181,13 +181,18 @@ def checkpoint_env(checkpoint: dict, seed: int):
     return make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
 
 
-def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int):
+def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int, *, acting=None):
     """Rebuild a checkpoint's agent and env and play deterministic episodes with it.
 
     Args:
         checkpoint: a loaded ``checkpoints/last.pt`` of the training script.
         n_episodes: episodes to play (policy: posterior mean, actor mean, no noise).
         seed: seed of the env (:func:`~torchrl_dmwm.envs.make_env`, the checkpoint's options).
+
+    Keyword Args:
+        acting: ``acting(agent, env) -> module`` that picks the action from the posterior
+            ``"state"`` / ``"belief"`` in place of the actor, e.g. a
+            :class:`~torchrl_dmwm.GradMPCPlanner` over the agent's world model (DMWM-GD).
 
     Returns:
         ``(agent, episodes)``: the :class:`DMWMAgent` in eval mode and the ``[E, T]`` episodes
@@ -200,7 +205,8 @@ def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int):
     agent.eval()
     env = checkpoint_env(checkpoint, seed)
     try:
-        policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
+        picker = agent.actor if acting is None else acting(agent, env)
+        policy = make_policy(agent.world_model, picker, agent.action_spec, exploration_noise=0)
         return agent, collect_episodes(env, policy, n_episodes)
     finally:
         env.close()
