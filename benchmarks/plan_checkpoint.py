@@ -2,11 +2,12 @@
 
 Algorithm 2 acts by planning in the world model that Algorithm 1 trains. This script loads runs'
 last checkpoints and plays the same deterministic held-out episodes (env seed ``seed + 10_000``,
-as ``torchrl_dmwm.evaluation.report``) twice: with the actor, and with
+as ``torchrl_dmwm.evaluation.report``) with the actor, and with
 :class:`~torchrl_dmwm.GradMPCPlanner` over the run's world model (``--horizon``,
-``--candidates``, ``--iterations``; Table 3: 12 / 1000 / 40), its return bootstrapped with the
-learned value unless ``--no-value``. Prints the return of every episode and the wall time per
-agent step of each.
+``--candidates``, ``--iterations``; Table 3: 12 / 1000 / 40) once per ``--optimizers`` entry
+(``adam``: the default, ``sgd``: the paper's literal ``a ← a + η ∇R``), its return
+bootstrapped with the learned value unless ``--no-value``, each candidate's best iterate kept
+unless ``--no-keep-best``. Prints the return of every episode and the wall time per agent step.
 
     OMP_NUM_THREADS=1 python benchmarks/plan_checkpoint.py RUN_DIR --candidates 100 --iterations 10
 """
@@ -31,7 +32,7 @@ from torchrl_dmwm.evaluation.runs import (  # noqa: E402
 )
 
 
-def planner_builder(args: argparse.Namespace, gamma: float):
+def planner_builder(args: argparse.Namespace, gamma: float, optimizer: str):
     """``acting(agent, env)`` for :func:`play_checkpoint`: Grad-MPC in the agent's world model."""
 
     def build(agent, env) -> GradMPCPlanner:
@@ -42,6 +43,8 @@ def planner_builder(args: argparse.Namespace, gamma: float):
             optim_steps=args.iterations,
             gamma=gamma,
             value=None if args.no_value else agent.value,
+            optimizer=optimizer,
+            keep_best=not args.no_keep_best,
         )
 
     return build
@@ -63,12 +66,15 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=12)
     parser.add_argument("--candidates", type=int, default=100)
     parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--optimizers", nargs="+", default=["adam"], choices=["adam", "sgd"])
     parser.add_argument("--no-value", action="store_true", help="plan without the value")
+    parser.add_argument("--no-keep-best", action="store_true", help="take the last iterates")
     args = parser.parse_args()
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads; Grad-MPC H "
         f"{args.horizon}, J {args.candidates}, I {args.iterations}, value bootstrap "
-        f"{not args.no_value}; {args.episodes} held-out episodes"
+        f"{not args.no_value}, keep best {not args.no_keep_best}; {args.episodes} held-out "
+        "episodes"
     )
     print(f"{'run':50s} {'acting':8s} {'mean':>8s} {'ms/step':>8s}  returns")
     for run in args.runs:
@@ -76,10 +82,10 @@ def main() -> None:
         config = checkpoint["config"]
         seed = int(config["seed"]) + HELD_OUT_SEED_OFFSET
         gamma = float(config["actor_critic"]["gamma"])
-        rows = {
-            "actor": play(checkpoint, args.episodes, seed),
-            "grad_mpc": play(checkpoint, args.episodes, seed, planner_builder(args, gamma)),
-        }
+        rows = {"actor": play(checkpoint, args.episodes, seed)}
+        for optimizer in args.optimizers:
+            acting = planner_builder(args, gamma, optimizer)
+            rows[f"mpc_{optimizer}"] = play(checkpoint, args.episodes, seed, acting)
         for name, (returns, ms) in rows.items():
             mean = sum(returns) / len(returns)
             listed = " ".join(f"{r:.1f}" for r in returns)

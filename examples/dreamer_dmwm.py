@@ -394,6 +394,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             init_std=cfg.planner.init_std,
             gamma=cfg.actor_critic.gamma,
             value=agent.value if cfg.planner.value_bootstrap else None,
+            optimizer=cfg.planner.optimizer,
+            keep_best=cfg.planner.keep_best,
         )
     policy = make_policy(
         agent.world_model,

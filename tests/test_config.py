@@ -39,6 +39,10 @@ def test_paper_preset_is_table_3():
     assert (ac.actor_lr, ac.value_lr, ac.eps, ac.gamma, ac.lmbda) == (1e-4, 1e-4, 1e-4, 0.99, 0.95)
     assert (ac.entropy_weight, ac.replay_value_weight) == (0.0, 0.0)
     assert (cfg.feedback.posterior, cfg.feedback.imagination) == (1.0, 1.0)
+    planner = cfg.planner
+    assert (planner.horizon, planner.candidates, planner.iterations) == (12, 1000, 40)
+    assert (planner.optimizer, planner.keep_best) == ("sgd", False)
+    assert (composed().planner.optimizer, composed().planner.keep_best) == ("adam", True)
 
 
 def test_cpu_preset_is_the_default_and_overrides_apply():

@@ -60,6 +60,38 @@ class TestGradMPC:
         best = returns.argmax(-1)
         torch.testing.assert_close(planner._plan, candidates[torch.arange(2), best])
 
+    @pytest.mark.parametrize("keep_best", [True, False])
+    def test_keep_best_is_never_worse_than_the_first_draws(self, keep_best):
+        # A concave return with its peak inside the bounds, and SGD steps far too large for it:
+        # every step throws the candidates onto the bounds, where the return is lower.
+        planner, _ = make_planner(warm_start=False, optimizer="sgd", step_sizes=(1e4,))
+        planner.keep_best = keep_best
+        planner.imagined_return = lambda state, belief, a: -((a - 0.1) ** 2).sum((-1, -2))
+        td = starts(4)
+        planner.optim_steps = 0
+        torch.manual_seed(2)
+        planner(td)
+        first_draws = planner.imagined_return(None, None, planner._plan)
+        planner.optim_steps = 4
+        torch.manual_seed(2)
+        planner(td)
+        planned = planner.imagined_return(None, None, planner._plan)
+        if keep_best:
+            torch.testing.assert_close(planned, first_draws)  # the steps only made it worse
+        else:
+            assert (planned < first_draws).all() and planner._plan.abs().min() == 1
+
+    def test_adam_moves_each_action_by_at_most_the_step_size(self):
+        planner, _ = make_planner(
+            num_candidates=1, optim_steps=1, step_sizes=(0.01,), init_std=0.0, warm_start=False
+        )
+        planner.keep_best = False  # the one stepped candidate, not the better of both
+        planner(starts(3))
+        moved = planner._plan.abs()  # from the all-zero start
+        assert moved.max() <= 0.01 + 1e-6 and moved.max() > 0.009
+        with pytest.raises(ValueError, match="optimizer must be one of"):
+            make_planner(optimizer="newton")
+
     def test_step_size_schedule(self):
         planner, _ = make_planner(optim_steps=40)
         sizes = [planner.step_size(i) for i in range(40)]

@@ -6,6 +6,13 @@ return, and improved by ``I`` steps of gradient **ascent** on that return with a
 size (Table 3: 0.1 → 0.01 → 0.005 → 0.0001). The first action of the best candidate is taken.
 The paper writes the update as ``a ← a − η∇R`` while maximising ``R``; the ascent direction is
 used here (DESIGN.md §2).
+
+Two departures from Algorithm 2's literal update, both switchable: the steps are Adam's
+(``optimizer="adam"``: each action moves by about ``η``, whatever the scale of the return; the
+literal ``a ← a + η∇R`` is ``optimizer="sgd"``), and each candidate keeps its best iterate
+(``keep_best``). On a trained cartpole-balance model ``|∂R/∂a|`` is 100-250, so the literal
+step of 0.1 moves an action by 10-25 and throws every candidate onto the bounds: the planned
+return fell below that of the first draws (``benchmarks/plan_checkpoint.py``, README).
 """
 
 from __future__ import annotations
@@ -19,6 +26,8 @@ from torch import nn
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_dmwm.envs.imagination import DMWMImaginationEnv
+
+OPTIMIZERS = ("adam", "sgd")
 
 
 class GradMPCPlanner(MPCPlannerBase):
@@ -45,6 +54,10 @@ class GradMPCPlanner(MPCPlannerBase):
             ``nn.Module`` called with ``(state, belief)``; TorchRL's ``MLP`` concatenates them).
         warm_start: sample around the previous plan shifted by one step; the plan is dropped
             where ``"is_init"`` is set and whenever the batch shape changes.
+        optimizer: ``"adam"`` (Adam steps, ``step_sizes`` as its learning rates) or ``"sgd"``
+            (the paper's ``a ← a + η ∇R``).
+        keep_best: score every iterate and keep each candidate's best (the scores come with
+            the gradients, so this costs no extra rollout); ``False`` takes the last iterates.
         action_key: where the action is written.
 
     Examples:
@@ -65,10 +78,16 @@ class GradMPCPlanner(MPCPlannerBase):
         gamma: float = 0.99,
         value: nn.Module | None = None,
         warm_start: bool = True,
+        optimizer: str = "adam",
+        keep_best: bool = True,
         action_key="action",
     ):
         if not isinstance(env, DMWMImaginationEnv):
             raise TypeError(f"GradMPCPlanner needs a DMWMImaginationEnv, got {type(env).__name__}.")
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(
+                f"GradMPCPlanner: optimizer must be one of {OPTIMIZERS}, got {optimizer!r}."
+            )
         if planning_horizon < 1 or num_candidates < 1 or optim_steps < 0 or not step_sizes:
             raise ValueError(
                 "planning_horizon and num_candidates must be >= 1, optim_steps >= 0, "
@@ -91,6 +110,8 @@ class GradMPCPlanner(MPCPlannerBase):
             value = value.module
         self.value = value
         self.warm_start = warm_start
+        self.optimizer = optimizer
+        self.keep_best = keep_best
         self._plan: torch.Tensor | None = None
 
     def reset_plan(self) -> None:
@@ -121,6 +142,25 @@ class GradMPCPlanner(MPCPlannerBase):
             total = total + discount * self.value(state, belief).squeeze(-1)
         return total.reshape(batch)
 
+    def _best(
+        self,
+        returns: torch.Tensor,
+        candidates: torch.Tensor,
+        best_returns: torch.Tensor | None,
+        best_candidates: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each candidate's best iterate so far (with ``keep_best``), else the latest one.
+
+        ``candidates`` are updated in place afterwards: what is kept is a copy.
+        """
+        if best_returns is None or not self.keep_best:
+            return returns, candidates.clone()
+        improved = returns > best_returns
+        return (
+            torch.where(improved, returns, best_returns),
+            torch.where(improved[..., None, None], candidates, best_candidates),
+        )
+
     def planning(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Optimise the candidates and return the best one's first action, ``[..., A]``."""
         for key in ("state", "belief"):
@@ -146,16 +186,34 @@ class GradMPCPlanner(MPCPlannerBase):
         with torch.inference_mode(False), torch.enable_grad():
             if inference:  # inference tensors cannot enter autograd: plan on normal copies
                 candidates, state, belief = candidates.clone(), state.clone(), belief.clone()
+            candidates = candidates.detach().requires_grad_(True)
+            adam = None
+            if self.optimizer == "adam":
+                adam = torch.optim.Adam([candidates], maximize=True)
+            best_returns, best_candidates = None, candidates.detach()
             for iteration in range(self.optim_steps):
-                candidates = candidates.detach().requires_grad_(True)
                 returns = self.imagined_return(state, belief, candidates)
                 (grad,) = torch.autograd.grad(returns.sum(), candidates)
+                best_returns, best_candidates = self._best(
+                    returns.detach(), candidates.detach(), best_returns, best_candidates
+                )
                 step = self.step_size(iteration)
-                candidates = (candidates + step * grad).clamp(low, high)
+                with torch.no_grad():
+                    if adam is None:
+                        candidates += step * grad
+                    else:
+                        candidates.grad = grad
+                        adam.param_groups[0]["lr"] = step
+                        adam.step()
+                    candidates.clamp_(low, high)
         with torch.no_grad():
-            returns = self.imagined_return(state, belief, candidates.detach())
-        best = returns.argmax(-1)
+            candidates = candidates.detach()
+            returns = self.imagined_return(state, belief, candidates)
+            best_returns, best_candidates = self._best(
+                returns, candidates, best_returns, best_candidates
+            )
+        best = best_returns.argmax(-1)
         index = best.reshape(*batch, 1, 1, 1).expand(*batch, 1, *shape[-2:])
-        plan = candidates.detach().gather(-3, index).squeeze(-3)
+        plan = best_candidates.gather(-3, index).squeeze(-3)
         self._plan = plan
         return plan[..., 0, :]

@@ -41,3 +41,11 @@ actor_critic:
 feedback:
   posterior: 1.0
   imagination: 1.0
+planner:
+  horizon: 12
+  candidates: 1000
+  iterations: 40
+  # Algorithm 2's literal update; the schema's Adam steps with the best iterate kept
+  # (`planner.optimizer=adam planner.keep_best=true`) plan better (README, benchmarks/plan_checkpoint.py).
+  optimizer: sgd
+  keep_best: false
