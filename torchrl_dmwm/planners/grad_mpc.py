@@ -147,7 +147,7 @@ class GradMPCPlanner(MPCPlannerBase):
         returns: torch.Tensor,
         candidates: torch.Tensor,
         best_returns: torch.Tensor | None,
-        best_candidates: torch.Tensor,
+        best_candidates: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Each candidate's best iterate so far (with ``keep_best``), else the latest one.
 
@@ -190,7 +190,7 @@ class GradMPCPlanner(MPCPlannerBase):
             adam = None
             if self.optimizer == "adam":
                 adam = torch.optim.Adam([candidates], maximize=True)
-            best_returns, best_candidates = None, candidates.detach()
+            best_returns, best_candidates = None, None
             for iteration in range(self.optim_steps):
                 returns = self.imagined_return(state, belief, candidates)
                 (grad,) = torch.autograd.grad(returns.sum(), candidates)
