@@ -1,11 +1,12 @@
 """DMWM-GD on a trained run: Grad-MPC in its world model against its actor, held-out episodes.
 
 Algorithm 2 acts by planning in the world model that Algorithm 1 trains. This script loads runs'
-last checkpoints and plays the same deterministic held-out episodes (env seed ``seed + 10_000``,
-as ``torchrl_dmwm.evaluation.report``) with the actor, and with
-:class:`~torchrl_dmwm.GradMPCPlanner` over the run's world model (``--horizon``,
-``--candidates``, ``--iterations``; Table 3: 12 / 1000 / 40) once per ``--optimizers`` entry
-(``adam``: the default, ``sgd``: the paper's literal ``a ← a + η ∇R``), its return
+last checkpoints and plays the same held-out episodes (env seed ``seed + 10_000``, as
+``torchrl_dmwm.evaluation.report``; torch seeded with ``--seed`` before each policy) with the
+actor, and with :class:`~torchrl_dmwm.GradMPCPlanner` over the run's world model
+(``--horizon``, ``--candidates``, ``--iterations``, ``--init-std``; Table 3: 12 / 1000 / 40)
+once per ``--optimizers`` entry
+(``adam``: the default, ``sgd``: the paper's plain step ``a ← a + η ∇R``), its return
 bootstrapped with the learned value unless ``--no-value``, each candidate's best iterate kept
 unless ``--no-keep-best``. Prints the return of every episode and the wall time per agent step.
 
@@ -41,6 +42,7 @@ def planner_builder(args: argparse.Namespace, gamma: float, optimizer: str):
             planning_horizon=args.horizon,
             num_candidates=args.candidates,
             optim_steps=args.iterations,
+            init_std=args.init_std,
             gamma=gamma,
             value=None if args.no_value else agent.value,
             optimizer=optimizer,
@@ -50,8 +52,11 @@ def planner_builder(args: argparse.Namespace, gamma: float, optimizer: str):
     return build
 
 
-def play(checkpoint: dict, episodes: int, seed: int, acting=None) -> tuple[list[float], float]:
+def play(
+    checkpoint: dict, episodes: int, seed: int, torch_seed: int, acting=None
+) -> tuple[list[float], float]:
     """Returns of ``episodes`` episodes and the wall milliseconds per agent step."""
+    torch.manual_seed(torch_seed)  # the planner's candidate draws
     start = time.perf_counter()
     _, played = play_checkpoint(checkpoint, episodes, seed, acting=acting)
     elapsed = time.perf_counter() - start
@@ -66,6 +71,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=12)
     parser.add_argument("--candidates", type=int, default=100)
     parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--init-std", type=float, default=0.3, help="candidates' std")
+    parser.add_argument("--seed", type=int, default=0, help="torch seed before each policy")
     parser.add_argument("--optimizers", nargs="+", default=["adam"], choices=["adam", "sgd"])
     parser.add_argument("--no-value", action="store_true", help="plan without the value")
     parser.add_argument("--no-keep-best", action="store_true", help="take the last iterates")
@@ -82,10 +89,10 @@ def main() -> None:
         config = checkpoint["config"]
         seed = int(config["seed"]) + HELD_OUT_SEED_OFFSET
         gamma = float(config["actor_critic"]["gamma"])
-        rows = {"actor": play(checkpoint, args.episodes, seed)}
+        rows = {"actor": play(checkpoint, args.episodes, seed, args.seed)}
         for optimizer in args.optimizers:
             acting = planner_builder(args, gamma, optimizer)
-            rows[f"mpc_{optimizer}"] = play(checkpoint, args.episodes, seed, acting)
+            rows[f"mpc_{optimizer}"] = play(checkpoint, args.episodes, seed, args.seed, acting)
         for name, (returns, ms) in rows.items():
             mean = sum(returns) / len(returns)
             listed = " ".join(f"{r:.1f}" for r in returns)

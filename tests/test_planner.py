@@ -31,9 +31,12 @@ class TestGradMPC:
         assert out["action"].abs().max() <= 1
         assert all(p.grad is None for p in wm.parameters())
 
-    def test_gradient_ascent_improves_the_imagined_return(self):
+    @pytest.mark.parametrize("optimizer", ["adam", "sgd"])
+    def test_gradient_ascent_improves_the_imagined_return(self, optimizer):
         torch.manual_seed(0)
-        planner, _ = make_planner(optim_steps=0, warm_start=False, step_sizes=(0.5,))
+        planner, _ = make_planner(
+            optim_steps=0, warm_start=False, step_sizes=(0.5,), optimizer=optimizer
+        )
         td = starts(4)
         torch.manual_seed(1)
         planner(td)
@@ -60,35 +63,56 @@ class TestGradMPC:
         best = returns.argmax(-1)
         torch.testing.assert_close(planner._plan, candidates[torch.arange(2), best])
 
-    @pytest.mark.parametrize("keep_best", [True, False])
-    def test_keep_best_is_never_worse_than_the_first_draws(self, keep_best):
-        # A concave return with its peak inside the bounds, and SGD steps far too large for it:
-        # every step throws the candidates onto the bounds, where the return is lower.
-        planner, _ = make_planner(warm_start=False, optimizer="sgd", step_sizes=(1e4,))
-        planner.keep_best = keep_best
+    @staticmethod
+    def concave_planner(**kwargs):
+        """A planner whose return peaks at ``a = 0.1`` inside the bounds (SGD, no warm start)."""
+        planner, _ = make_planner(warm_start=False, optimizer="sgd", **kwargs)
         planner.imagined_return = lambda state, belief, a: -((a - 0.1) ** 2).sum((-1, -2))
-        td = starts(4)
-        planner.optim_steps = 0
-        torch.manual_seed(2)
-        planner(td)
-        first_draws = planner.imagined_return(None, None, planner._plan)
-        planner.optim_steps = 4
-        torch.manual_seed(2)
-        planner(td)
-        planned = planner.imagined_return(None, None, planner._plan)
-        if keep_best:
-            torch.testing.assert_close(planned, first_draws)  # the steps only made it worse
-        else:
-            assert (planned < first_draws).all() and planner._plan.abs().min() == 1
+        return planner
 
-    def test_adam_moves_each_action_by_at_most_the_step_size(self):
+    def plan(self, planner, td, optim_steps):
+        planner.optim_steps = optim_steps
+        torch.manual_seed(2)
+        planner(td)
+        return planner._plan
+
+    @pytest.mark.parametrize(
+        "step_sizes, best_iterate",
+        [
+            ((0.25, 0.25, 1e4, 1e4), 2),  # two steps towards the peak, then overshooting ones
+            ((0.25,), 4),  # every step improves: the final iterate is the best
+        ],
+    )
+    def test_keep_best_takes_each_candidates_best_iterate(self, step_sizes, best_iterate):
+        planner, td = self.concave_planner(step_sizes=step_sizes, keep_best=True), starts(4)
+        first_draws = self.plan(planner, td, optim_steps=0)
+        planned = self.plan(planner, td, optim_steps=4)
+        # a step of 0.25 halves the distance to the peak (gradient -2 (a - 0.1)); the best
+        # candidate stays the one that started closest
+        expected = 0.1 + 0.5**best_iterate * (first_draws - 0.1)
+        torch.testing.assert_close(planned, expected)
+
+    def test_without_keep_best_the_last_iterates_are_taken(self):
+        planner, td = self.concave_planner(step_sizes=(1e4,), keep_best=False), starts(4)
+        first_draws = planner.imagined_return(None, None, self.plan(planner, td, optim_steps=0))
+        planned = self.plan(planner, td, optim_steps=4)
+        assert planned.abs().min() == 1  # thrown onto the bounds
+        assert (planner.imagined_return(None, None, planned) < first_draws).all()
+
+    def test_adam_moves_each_action_by_about_the_step_size(self):
         planner, _ = make_planner(
-            num_candidates=1, optim_steps=1, step_sizes=(0.01,), init_std=0.0, warm_start=False
+            num_candidates=1,
+            optim_steps=1,
+            step_sizes=(0.01,),
+            init_std=0.0,
+            warm_start=False,
+            keep_best=False,  # the one stepped candidate, not the better of both
         )
-        planner.keep_best = False  # the one stepped candidate, not the better of both
         planner(starts(3))
-        moved = planner._plan.abs()  # from the all-zero start
-        assert moved.max() <= 0.01 + 1e-6 and moved.max() > 0.009
+        moved = planner._plan.abs()  # from the all-zero start: Adam's first step is η sign(g)
+        assert moved.max() <= 0.01 + 1e-6 and moved.min() > 0.009
+
+    def test_unknown_optimizer_raises(self):
         with pytest.raises(ValueError, match="optimizer must be one of"):
             make_planner(optimizer="newton")
 

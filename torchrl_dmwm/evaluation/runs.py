@@ -20,8 +20,9 @@ import inspect
 import json
 import os
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -37,6 +38,11 @@ from torchrl_dmwm.evaluation.metrics import (
     posterior_transitions,
     regulariser_satisfaction,
 )
+
+if TYPE_CHECKING:
+    from torchrl.envs import EnvBase
+
+    from torchrl_dmwm.agent import DMWMAgent
 
 __all__ = [
     "CHECKPOINT_FILE",
@@ -181,12 +187,21 @@ def checkpoint_env(checkpoint: dict, seed: int):
     return make_env(env_info["name"], seed=seed, **_env_kwargs(env_info))
 
 
-def play_checkpoint(checkpoint: dict, n_episodes: int, seed: int, *, acting=None):
-    """Rebuild a checkpoint's agent and env and play deterministic episodes with it.
+def play_checkpoint(
+    checkpoint: dict,
+    n_episodes: int,
+    seed: int,
+    *,
+    acting: Callable[[DMWMAgent, EnvBase], torch.nn.Module] | None = None,
+):
+    """Rebuild a checkpoint's agent and env and play episodes with it.
+
+    The episodes are deterministic with the actor (posterior mean, actor mean, no noise); a
+    planner given as ``acting`` still draws its candidates from torch's global generator.
 
     Args:
         checkpoint: a loaded ``checkpoints/last.pt`` of the training script.
-        n_episodes: episodes to play (policy: posterior mean, actor mean, no noise).
+        n_episodes: episodes to play.
         seed: seed of the env (:func:`~torchrl_dmwm.envs.make_env`, the checkpoint's options).
 
     Keyword Args:

@@ -5,14 +5,15 @@ by one step: warm start), imagined through the world model's prior, scored by th
 return, and improved by ``I`` steps of gradient **ascent** on that return with a piecewise step
 size (Table 3: 0.1 → 0.01 → 0.005 → 0.0001). The first action of the best candidate is taken.
 The paper writes the update as ``a ← a − η∇R`` while maximising ``R``; the ascent direction is
-used here (DESIGN.md §2).
+used here (docs/DESIGN.md §2).
 
-Two departures from Algorithm 2's literal update, both switchable: the steps are Adam's
+Two departures from Algorithm 2's plain gradient step, both switchable: the steps are Adam's
 (``optimizer="adam"``: each action moves by about ``η``, whatever the scale of the return; the
-literal ``a ← a + η∇R`` is ``optimizer="sgd"``), and each candidate keeps its best iterate
-(``keep_best``). On a trained cartpole-balance model ``|∂R/∂a|`` is 100-250, so the literal
-step of 0.1 moves an action by 10-25 and throws every candidate onto the bounds: the planned
-return fell below that of the first draws (``benchmarks/plan_checkpoint.py``, README).
+plain step ``a ← a + η∇R``, with the ascent sign, is ``optimizer="sgd"``), and each candidate
+keeps its best iterate (``keep_best``). On a trained cartpole-balance model ``|∂R/∂a|`` is
+100-250, so the plain step of 0.1 moves an action by 10-25 and throws every candidate onto the
+bounds: the planned return fell below that of the first draws (``benchmarks/plan_checkpoint.py``,
+README).
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ class GradMPCPlanner(MPCPlannerBase):
         warm_start: sample around the previous plan shifted by one step; the plan is dropped
             where ``"is_init"`` is set and whenever the batch shape changes.
         optimizer: ``"adam"`` (Adam steps, ``step_sizes`` as its learning rates) or ``"sgd"``
-            (the paper's ``a ← a + η ∇R``).
+            (the paper's plain step ``a ← a + η ∇R``, ascent sign).
         keep_best: score every iterate and keep each candidate's best (the scores come with
             the gradients, so this costs no extra rollout); ``False`` takes the last iterates.
         action_key: where the action is written.
@@ -194,9 +195,10 @@ class GradMPCPlanner(MPCPlannerBase):
             for iteration in range(self.optim_steps):
                 returns = self.imagined_return(state, belief, candidates)
                 (grad,) = torch.autograd.grad(returns.sum(), candidates)
-                best_returns, best_candidates = self._best(
-                    returns.detach(), candidates.detach(), best_returns, best_candidates
-                )
+                if self.keep_best:
+                    best_returns, best_candidates = self._best(
+                        returns.detach(), candidates.detach(), best_returns, best_candidates
+                    )
                 step = self.step_size(iteration)
                 with torch.no_grad():
                     if adam is None:
