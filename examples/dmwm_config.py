@@ -73,8 +73,8 @@ class PlannerConfig:
     iterations: int = 40  # I gradient-ascent steps (step sizes 0.1 / 0.01 / 0.005 / 1e-4)
     init_std: float = 0.3  # candidates around the warm-start plan
     value_bootstrap: bool = True  # add gamma^H v(s_H) of the learned value
-    # Not the paper's literal update (sgd: a <- a + lr * dR/da, which throws the candidates onto
-    # the action bounds at Table 3's step sizes): Adam steps, and each candidate's best iterate.
+    # Not the paper's plain gradient step (sgd: a <- a + lr * dR/da, which throws the candidates
+    # onto the action bounds at Table 3's step sizes): Adam steps, each candidate's best iterate.
     optimizer: str = "adam"
     keep_best: bool = True
 

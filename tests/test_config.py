@@ -41,7 +41,7 @@ def test_paper_preset_is_table_3():
     assert (cfg.feedback.posterior, cfg.feedback.imagination) == (1.0, 1.0)
     planner = cfg.planner
     assert (planner.horizon, planner.candidates, planner.iterations) == (12, 1000, 40)
-    assert (planner.optimizer, planner.keep_best) == ("sgd", False)
+    assert (planner.optimizer, planner.keep_best, planner.value_bootstrap) == ("sgd", False, False)
     assert (composed().planner.optimizer, composed().planner.keep_best) == ("adam", True)
 
 

@@ -45,7 +45,9 @@ planner:
   horizon: 12
   candidates: 1000
   iterations: 40
-  # Algorithm 2's literal update; the schema's Adam steps with the best iterate kept
+  init_std: 0.3  # not given in the paper (candidates ~ N(mu_t, sigma_t^2))
+  value_bootstrap: false  # Algorithm 2 scores the H imagined rewards only
+  # Algorithm 2's plain gradient step; the schema's Adam steps with the best iterate kept
   # (`planner.optimizer=adam planner.keep_best=true`) plan better (README, benchmarks/plan_checkpoint.py).
   optimizer: sgd
   keep_best: false
