@@ -6,7 +6,10 @@ time, each with one torch thread, into ``ROOT/<task>_<algo>_s<seed>``; then prin
 return at ``--at`` env steps, the consistency at H = 10 and the wall time. A finished run (with
 ``summary.json``) is read, not rerun; an interrupted one resumes from its checkpoint, so the
 command can simply be run again (one killed before its first checkpoint is renamed
-``<name>.aborted_<time>`` and started afresh).
+``<name>.aborted_<time>`` and started afresh). The budgets among the extra arguments
+(``total_env_steps=``, ``max_updates=``) go to resumed runs too, and a finished run whose
+counters are below a budget given there is resumed to it (``-- total_env_steps=100000``
+continues 50k runs to 100k); every other extra argument only reaches fresh runs.
 
     python benchmarks/learning.py --root runs/learning      # 2 tasks x 2 algos x 2 seeds
     python benchmarks/learning.py --root runs/learning --tasks cartpole-balance --seeds 0 1 2
@@ -28,15 +31,32 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 SCRIPT = Path(__file__).resolve().parent.parent / "examples" / "dreamer_dmwm.py"
+BUDGETS = {"total_env_steps": "env_steps", "max_updates": "updates"}  # override: its counter
+
+
+def budget_overrides(extra: list[str]) -> list[str]:
+    """The ``total_env_steps=`` / ``max_updates=`` overrides among ``extra``."""
+    return [o for o in extra if o.split("=")[0] in BUDGETS]
+
+
+def wants_more(summary: dict, budgets: list[str]) -> bool:
+    """Whether a finished run's counters are below one of the ``budgets``."""
+    for override in budgets:
+        key, value = override.split("=", 1)
+        if value.lower() not in ("null", "none") and summary[BUDGETS[key]] < int(value):
+            return True
+    return False
 
 
 def run_one(root: Path, task: str, algo: str, seed: int, extra: list[str]) -> Path:
     """Runs (or resumes, or skips) one training run; returns its directory."""
     run_dir = root / f"{task}_{algo}_s{seed}"
-    if (run_dir / "summary.json").is_file():
+    budgets = budget_overrides(extra)
+    summary = run_dir / "summary.json"
+    if summary.is_file() and not wants_more(json.loads(summary.read_text()), budgets):
         return run_dir
     if (run_dir / "checkpoints" / "last.pt").is_file():
-        args = [f"resume={run_dir}"]
+        args = [f"resume={run_dir}", *budgets]
     else:
         if (run_dir / "replay").exists():  # killed before its first checkpoint: keep it aside
             run_dir.rename(

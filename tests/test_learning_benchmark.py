@@ -1,0 +1,61 @@
+"""benchmarks/learning.py decides which runs to start, resume or skip (no training here)."""
+
+import json
+
+import pytest
+
+from benchmarks import learning
+
+
+@pytest.fixture
+def launched(monkeypatch):
+    """The argument lists ``run_one`` would launch the training script with."""
+    calls = []
+    monkeypatch.setattr(learning.subprocess, "run", lambda command, **_: calls.append(command))
+    return calls
+
+
+def make_run(root, *, finished_at=None):
+    """A run dir with a checkpoint, and a summary if ``finished_at`` env steps are given."""
+    run = root / "cartpole-swingup_dmwm_ac_s0"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.pt").write_bytes(b"")
+    if finished_at is not None:
+        summary = {"env_steps": finished_at, "updates": 4600}
+        (run / "summary.json").write_text(json.dumps(summary))
+    return run
+
+
+def run_one(root, extra):
+    return learning.run_one(root, "cartpole-swingup", "dmwm_ac", 0, extra)
+
+
+def test_finished_run_is_skipped_unless_a_larger_budget_is_given(tmp_path, launched):
+    run = make_run(tmp_path, finished_at=50_000)
+    assert run_one(tmp_path, ["collect_interval=100"]) == run
+    assert run_one(tmp_path, ["total_env_steps=50000"]) == run
+    assert launched == []
+    run_one(tmp_path, ["collect_interval=100", "total_env_steps=100000"])
+    (command,) = launched
+    assert command[2:] == ["progress=false", f"resume={run}", "total_env_steps=100000"]
+
+
+def test_interrupted_run_resumes_with_the_budgets_only(tmp_path, launched):
+    run = make_run(tmp_path)
+    run_one(tmp_path, ["collect_interval=100", "max_updates=9000", "total_env_steps=100000"])
+    (command,) = launched
+    assert command[3:] == [f"resume={run}", "max_updates=9000", "total_env_steps=100000"]
+
+
+def test_fresh_run_gets_every_extra_argument(tmp_path, launched):
+    run_one(tmp_path, ["collect_interval=100", "total_env_steps=100000"])
+    (command,) = launched
+    assert command[-2:] == ["collect_interval=100", "total_env_steps=100000"]
+    assert "env=cartpole-swingup" in command and "algo=dmwm_ac" in command
+
+
+def test_wants_more():
+    summary = {"env_steps": 50_000, "updates": 4600}
+    assert learning.wants_more(summary, ["max_updates=5000"])
+    assert not learning.wants_more(summary, ["max_updates=4600", "total_env_steps=null"])
+    assert learning.budget_overrides(["a=1", "total_env_steps=2"]) == ["total_env_steps=2"]
