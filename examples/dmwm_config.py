@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
 
 
 @dataclass
@@ -151,6 +152,16 @@ class TrainConfig:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
 
+def hydra_output_dir(resume: str | None, fresh: str, time: str) -> str:
+    """Hydra's output dir: ``fresh`` for a new run, ``<resume>/resumes/<time>`` for a resume.
+
+    A resume trains into the run it continues; its Hydra record (``.hydra/``, the job log) is
+    kept inside that run, not in a stray new run dir.
+    """
+    return f"{resume}/resumes/{time}" if resume else fresh
+
+
 def register_configs() -> None:
-    """Register the schema so the YAML presets are type-checked against it."""
+    """Register the schema (the YAML presets are type-checked against it) and the run-dir rule."""
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+    OmegaConf.register_new_resolver("dmwm_output_dir", hydra_output_dir, replace=True)

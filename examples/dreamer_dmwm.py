@@ -332,9 +332,8 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
         if not (run_dir / CHECKPOINT).exists():
             raise FileNotFoundError(f"resume: no {CHECKPOINT} in {run_dir}.")
         # the checkpoint's config defines the experiment; only the budgets may change
-        fixed = [
-            o for o in HydraConfig.get().overrides.task if o.split("=")[0] not in RESUME_OVERRIDES
-        ]
+        overrides = {o.split("=")[0]: o for o in HydraConfig.get().overrides.task}
+        fixed = [o for key, o in overrides.items() if key not in RESUME_OVERRIDES]
         if fixed:
             raise ValueError(
                 f"resume: only {', '.join(RESUME_OVERRIDES[1:])} can be overridden, the run "
@@ -343,8 +342,9 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
         state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
         # onto the schema: fields added since the checkpoint was written take their defaults
         saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
-        for key in RESUME_OVERRIDES:
-            saved[key] = cfg[key] if key != "resume" else str(run_dir)
+        saved.resume = str(run_dir)
+        for key in set(RESUME_OVERRIDES[1:]) & set(overrides):  # the others keep the run's
+            saved[key] = cfg[key]
         env_steps, updates = state["counters"]["env_steps"], state["counters"]["updates"]
         if env_steps >= saved.total_env_steps or updates >= (saved.max_updates or math.inf):
             raise ValueError(

@@ -132,6 +132,12 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     aside = run_dir / "logs" / f"after_checkpoint_{summary['env_steps']}" / "scalars" / "train"
     assert (aside / "kl.csv").read_text() == f"{summary['env_steps'] + 10_000},123.0\n"
     assert resumed["updates"] == 3
+    # a budget not passed again is the run's own (TINY's), not the preset's default
+    resumed_config = torch.load(ckpt_path, weights_only=False)["config"]
+    assert resumed_config["total_env_steps"] == 100000 and resumed_config["max_updates"] == 3
+    # Hydra's record of the resume is kept in the run, not in a new run dir under the cwd
+    assert not (tmp_path / "runs").exists()
+    assert len(list((run_dir / "resumes").glob("*/.hydra/overrides.yaml"))) == 1
     assert resumed["episodes"] == summary["episodes"] + 1
     assert resumed["env_steps"] > summary["env_steps"]
     assert resumed["replay_transitions"] == summary["replay_transitions"] + 12

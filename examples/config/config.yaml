@@ -6,7 +6,8 @@ defaults:
 
 hydra:
   run:
-    dir: runs/${env}/${algo}/seed${seed}_${now:%Y%m%d-%H%M%S}
+    # a fresh run's dir; a resume= keeps Hydra's record in <resume>/resumes/<time>
+    dir: ${dmwm_output_dir:${resume},'runs/${env}/${algo}/seed${seed}_${now:%Y%m%d-%H%M%S}',${now:%Y%m%d-%H%M%S}}
   sweep:
     dir: multirun/${now:%Y%m%d-%H%M%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
