@@ -113,7 +113,12 @@ class ActorCriticConfig:
 
 @dataclass
 class TrainConfig:
-    """Everything one run of Algorithm 1 needs."""
+    """Everything one run of Algorithm 1 needs.
+
+    An "episode" in the counts below (``seed_episodes``, ``eval_every``, ``checkpoint_every``)
+    is one collection of an episode's length in agent steps: exactly one episode on DMC, and
+    parts of several on tasks that end early (gym, MyoSuite).
+    """
 
     algo: str = "dmwm_ac"  # dmwm_ac | dreamer (S2 -> S1 feedback off) | dmwm_gd (Grad-MPC acting)
     env: str = "cartpole-swingup"  # a DMC task of the paper or gym:<id>

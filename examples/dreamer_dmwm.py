@@ -72,7 +72,8 @@ register_configs()
 
 CHECKPOINT = "checkpoints/last.pt"
 ALGOS = ("dmwm_ac", "dreamer", "dmwm_gd")
-REPLAY_KEYS = ["action", "is_init", ("collector", "traj_ids")]
+TRAJ_KEY = ("collector", "traj_ids")
+REPLAY_KEYS = ["action", "is_init", TRAJ_KEY]
 NEXT_KEYS = ["reward", "done", "terminated", "truncated"]
 
 
@@ -95,15 +96,18 @@ def build_env(cfg: DictConfig, seed: int):
     )
 
 
-def episode_length(env) -> int:
-    """Agent steps of one episode: the env's ``StepCounter`` limit (or gymnasium's)."""
+def episode_length(env, action_repeat: int) -> int:
+    """Agent steps of one episode: the env's ``StepCounter`` limit (or gymnasium's).
+
+    Gymnasium's time limit counts env steps; ``action_repeat`` of them make one agent step.
+    """
     for transform in env.transform:
         if isinstance(transform, StepCounter) and transform.max_steps is not None:
             return transform.max_steps
     limit = getattr(env.base_env._env.spec, "max_episode_steps", None)
     if limit is None:
         raise ValueError("the env has no episode limit: set max_episode_steps.")
-    return limit
+    return -(-limit // action_repeat)
 
 
 def build_agent(cfg: DictConfig, env) -> DMWMAgent:
@@ -138,17 +142,31 @@ def build_agent(cfg: DictConfig, env) -> DMWMAgent:
 
 
 def build_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffer:
-    """Memory-mapped buffer in the run dir; slices never cross an episode end, pixels uint8."""
+    """Memory-mapped buffer in the run dir; slices stay in one trajectory, pixels uint8.
+
+    Trajectories are told apart by the collector's trajectory ids, not by ``done``: the batches
+    of several ``multi_async`` workers are stored one after the other, and one worker's
+    unfinished episode must not run on into another worker's.
+    """
     return TensorDictReplayBuffer(
         storage=LazyMemmapStorage(cfg.replay_size, scratch_dir=run_dir / "replay" / "storage"),
-        sampler=SliceSampler(
-            slice_len=cfg.batch_length, end_key=("next", "done"), strict_length=True
-        ),
+        sampler=SliceSampler(slice_len=cfg.batch_length, traj_key=TRAJ_KEY, strict_length=True),
         batch_size=cfg.batch_size * cfg.batch_length,
     )
 
 
-def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, random_frames):
+def next_trajectory_id(replay_buffer: TensorDictReplayBuffer) -> int:
+    """One past the largest trajectory id stored (0 when empty).
+
+    A new collector numbers its trajectories from 0 again; on resume its ids are shifted by this
+    so that they never continue a stored trajectory.
+    """
+    if len(replay_buffer) == 0:
+        return 0
+    return int(replay_buffer.storage[: len(replay_buffer)][TRAJ_KEY].max()) + 1
+
+
+def build_collector(cfg, env, policy, *, seed, frames_per_episode, total_frames, random_frames):
     """One episode per batch; random actions for the seed episodes (Algorithm 1).
 
     ``env`` is the single collector's env; ``multi_async`` workers build their own, worker ``i``
@@ -158,7 +176,7 @@ def build_collector(cfg, env, policy, *, frames_per_episode, total_frames, rando
 
         def make_worker_env(worker: int):
             torch.set_num_threads(1)  # spinning torch threads starve the software renderer
-            worker_env = build_env(cfg, cfg.seed + worker)
+            worker_env = build_env(cfg, seed + worker)
             worker_env.append_transform(policy.make_tensordict_primer())
             return worker_env
 
@@ -192,8 +210,13 @@ def build_logger(cfg: DictConfig, run_dir: Path):
     return get_logger(
         cfg.logger,
         logger_name=str(run_dir),
-        experiment_name="logs",
-        wandb_kwargs={"mode": cfg.wandb_mode, "project": "torchrl_dmwm", "config": dict(cfg)},
+        # tensorboard writes to run_dir/logs; wandb names the run
+        experiment_name="logs" if cfg.logger == "tensorboard" else f"{run_dir.name}",
+        wandb_kwargs={
+            "mode": cfg.wandb_mode,
+            "project": "torchrl_dmwm",
+            "config": OmegaConf.to_container(cfg, resolve=True),
+        },
     )
 
 
@@ -201,11 +224,14 @@ def optimizer_step(loss, optimizer, module, grad_clip: float, name: str) -> floa
     """Backward, clip ``module``'s gradient norm, step; returns the norm before clipping.
 
     Raises:
-        FloatingPointError: a non-finite ``name`` loss (before any parameter changes, so the
-            last checkpoint stays the last good state).
+        FloatingPointError: a non-finite ``name`` loss, before ``name``'s parameters change; the
+            run stops there, and its last checkpoint is the last good state.
     """
     if not torch.isfinite(loss):
-        raise FloatingPointError(f"non-finite {name} loss ({loss.item()}); nothing was updated.")
+        raise FloatingPointError(
+            f"non-finite {name} loss ({loss.item()}); the run stops before the {name} step "
+            f"(its last checkpoint holds the last good state)."
+        )
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip).item()
@@ -371,6 +397,15 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         raise ValueError(f"obs must be state or pixels, got {cfg.obs!r}.")
     if cfg.video and cfg.obs != "pixels":
         raise ValueError("video=true needs obs=pixels (the videos show decoded frames).")
+    positive = ("collect_interval", "batch_size", "batch_length", "eval_every", "eval_episodes")
+    positive += ("checkpoint_every", "num_workers")
+    if bad := [f"{k}={cfg[k]}" for k in positive if cfg[k] < 1]:
+        raise ValueError(f"{', '.join(bad)}: must be >= 1 ({', '.join(positive)}).")
+    if cfg.seed_episodes < 0 or cfg.pretrain_updates < 0:
+        raise ValueError(
+            f"seed_episodes={cfg.seed_episodes}, pretrain_updates={cfg.pretrain_updates}: "
+            f"must be >= 0."
+        )
     if cfg.bf16 and not cpu_has_native_bf16():
         warnings.warn(
             f"bf16=true, but this CPU has no bf16 instructions (AMX / AVX512-BF16): the "
@@ -381,8 +416,10 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     seed_everything(cfg.seed)
 
     # Environments and networks.
-    train_env = build_env(cfg, cfg.seed)
-    eval_env = build_env(cfg, cfg.seed + 1_000)  # the report evaluates on seed + 10_000
+    # a resumed run's envs take new seeds: its episodes do not start as the first ones did
+    env_seed = cfg.seed + (10_007 * state["counters"]["episodes"] if state else 0)
+    train_env = build_env(cfg, env_seed)
+    eval_env = build_env(cfg, env_seed + 1_000)  # the report evaluates on seed + 10_000
     agent = build_agent(cfg, train_env)
     acting = agent.actor
     if cfg.algo == "dmwm_gd":  # Algorithm 2: plan in the world model instead of sampling the actor
@@ -406,7 +443,13 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     train_env.append_transform(policy.make_tensordict_primer())
     eval_env.append_transform(policy.make_tensordict_primer())
     action_repeat = cfg.action_repeat or default_action_repeat(cfg.env)
-    frames_per_episode = episode_length(train_env)
+    frames_per_episode = episode_length(train_env, action_repeat)
+    if cfg.batch_length > frames_per_episode:
+        raise ValueError(
+            f"batch_length={cfg.batch_length} is longer than an episode ({frames_per_episode} "
+            f"agent steps), and slices never cross an episode end: lower batch_length or raise "
+            f"max_episode_steps."
+        )
 
     # Losses: System 1 + System 2 + feedback (DMWMLoss), actor and value in imagination (TorchRL).
     dmwm = cfg.algo != "dreamer"
@@ -491,11 +534,13 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         cfg,
         train_env,
         policy,
+        seed=env_seed,
         frames_per_episode=frames_per_episode,
         total_frames=remaining_episodes * frames_per_episode,
         random_frames=random_frames,
     )
     keep = REPLAY_KEYS + [("next", k) for k in NEXT_KEYS + [agent.world_model.obs_key]]
+    trajectory_id_offset = next_trajectory_id(replay_buffer)
 
     def update() -> dict:
         """One gradient step of every part: S1 + S2 + feedback, then actor and value."""
@@ -572,54 +617,62 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     previous_wall_time = counters.get("wall_time_s", 0.0)
     last_return, last_loss = float("nan"), float("nan")
     iteration_start = time.time()
-    for data in collector:
-        counters["episodes"] += 1
-        counters["env_steps"] += data.numel() * action_repeat
-        replay_buffer.extend(data.select(*keep))
-        counters["replay_transitions"] = len(replay_buffer)
-        done = data["next", "done"].squeeze(-1)
-        last_return = data["next", "episode_reward"][done].mean().item()
-        log({"train/episode_return": last_return, "train/episodes": counters["episodes"]})
+    try:
+        for data in collector:
+            counters["episodes"] += 1
+            counters["env_steps"] += data.numel() * action_repeat
+            stored = data.select(*keep)
+            stored[TRAJ_KEY] = stored[TRAJ_KEY] + trajectory_id_offset
+            replay_buffer.extend(stored)
+            counters["replay_transitions"] = len(replay_buffer)
+            done = data["next", "done"].squeeze(-1)
+            last_return = data["next", "episode_reward"][done].mean().item()
+            log({"train/episode_return": last_return, "train/episodes": counters["episodes"]})
 
-        if counters["episodes"] >= cfg.seed_episodes:
-            update_start = time.time()
-            # Dreamer-v1's "pretrain": extra updates on the seed episodes, once
-            first = counters["updates"] == 0
-            steps = cfg.collect_interval + (cfg.pretrain_updates if first else 0)
-            for _ in range(steps):
-                metrics = update()
-                counters["updates"] += 1
-                if cfg.max_updates is not None and counters["updates"] >= cfg.max_updates:
-                    break
-            update_time = time.time() - update_start
-            metrics["train/update_time_s"] = update_time / steps
-            metrics["train/env_steps_per_s"] = (counters["env_steps"] - start_env_steps) / (
-                time.time() - start_time
-            )
-            # one iteration of Algorithm 1: this episode's collection + its C updates
-            iteration_time = time.time() - iteration_start
-            metrics["train/iteration_time_s"] = iteration_time
-            metrics["train/iteration_env_steps_per_s"] = (
-                data.numel() * action_repeat / iteration_time
-            )
-            last_loss = metrics["train/loss_model_reco"]
-            log(metrics)
-            collector.update_policy_weights_()
+            if counters["episodes"] >= cfg.seed_episodes:
+                update_start = time.time()
+                # Dreamer-v1's "pretrain": extra updates on the seed episodes, once
+                first = counters["updates"] == 0
+                steps = cfg.collect_interval + (cfg.pretrain_updates if first else 0)
+                updates_before = counters["updates"]
+                for _ in range(steps):
+                    metrics = update()
+                    counters["updates"] += 1
+                    if cfg.max_updates is not None and counters["updates"] >= cfg.max_updates:
+                        break
+                update_time = time.time() - update_start
+                steps_run = counters["updates"] - updates_before
+                metrics["train/update_time_s"] = update_time / steps_run
+                metrics["train/env_steps_per_s"] = (counters["env_steps"] - start_env_steps) / (
+                    time.time() - start_time
+                )
+                # one iteration of Algorithm 1: this episode's collection + its C updates
+                iteration_time = time.time() - iteration_start
+                metrics["train/iteration_time_s"] = iteration_time
+                metrics["train/iteration_env_steps_per_s"] = (
+                    data.numel() * action_repeat / iteration_time
+                )
+                last_loss = metrics["train/loss_model_reco"]
+                log(metrics)
+                collector.update_policy_weights_()
 
-        if counters["episodes"] % cfg.eval_every == 0:
-            record_eval()
-        if counters["episodes"] % cfg.checkpoint_every == 0:
-            checkpoint()
+            if counters["episodes"] % cfg.eval_every == 0:
+                record_eval()
+            if counters["episodes"] % cfg.checkpoint_every == 0:
+                checkpoint()
+            if progress is not None:
+                progress.update(data.numel() * action_repeat)
+                progress.set_postfix(ret=f"{last_return:.1f}", reco=f"{last_loss:.3f}")
+            iteration_start = time.time()
+            budget_spent = counters["env_steps"] >= cfg.total_env_steps
+            if budget_spent or (
+                cfg.max_updates is not None and counters["updates"] >= cfg.max_updates
+            ):
+                break
+    finally:  # also on an error or Ctrl-C: stop the env workers
+        collector.shutdown()
         if progress is not None:
-            progress.update(data.numel() * action_repeat)
-            progress.set_postfix(ret=f"{last_return:.1f}", reco=f"{last_loss:.3f}")
-        iteration_start = time.time()
-        budget_spent = counters["env_steps"] >= cfg.total_env_steps
-        if budget_spent or (cfg.max_updates is not None and counters["updates"] >= cfg.max_updates):
-            break
-    collector.shutdown()
-    if progress is not None:
-        progress.close()
+            progress.close()
 
     if not eval_history or eval_history[-1]["episodes"] != counters["episodes"]:
         record_eval()

@@ -25,6 +25,8 @@ def agent():
 
 def test_round_trip_from_the_dict_and_both_file_layouts(agent, tmp_path):
     assert same_weights(DMWMAgent.from_checkpoint(agent.checkpoint()), agent)
+    # the training script's last.pt, loaded by the user
+    assert same_weights(DMWMAgent.from_checkpoint({"agent": agent.checkpoint()}), agent)
     torch.save(agent.checkpoint(), tmp_path / "agent.pt")
     torch.save({"agent": agent.checkpoint(), "step": 3}, tmp_path / "last.pt")
     for name in ("agent.pt", "last.pt"):
@@ -37,6 +39,8 @@ def test_a_file_without_an_agent_or_of_another_version_is_refused(agent, tmp_pat
     torch.save({"step": 3}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="holds no DMWMAgent checkpoint"):
         DMWMAgent.from_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="the checkpoint dict holds no DMWMAgent checkpoint"):
+        DMWMAgent.from_checkpoint({"step": 3})
     old = {**agent.checkpoint(), "version": 0}
     with pytest.raises(ValueError, match="version 0 is not supported"):
         DMWMAgent.from_checkpoint(old)

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
 
 from torchrl_dmwm import DMWMAgent
 from torchrl_dmwm.hardware import cpu_has_native_bf16
@@ -40,6 +42,15 @@ TINY = [
     "progress=false",
     "logger=csv",
 ]
+
+
+@pytest.fixture(scope="module")
+def script():
+    """The training script as a module (its functions, without running it)."""
+    spec = importlib.util.spec_from_file_location("dreamer_dmwm", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def run(args, cwd):
@@ -85,7 +96,7 @@ def check_run_dir(run_dir: Path, algo: str):
 
 
 @pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
-def test_state_smoke_run_and_resume(tmp_path, algo):
+def test_state_smoke_run_and_resume(tmp_path, algo, script):
     run_dir = tmp_path / "run"
     # the baseline run also covers DreamerV2's truncated-Normal actor option
     actor = ["actor_critic.distribution=trunc_normal"] if algo == "dreamer" else []
@@ -142,6 +153,11 @@ def test_state_smoke_run_and_resume(tmp_path, algo):
     assert resumed["env_steps"] > summary["env_steps"]
     assert resumed["replay_transitions"] == summary["replay_transitions"] + 12
     assert len(resumed["eval_history"]) >= len(summary["eval_history"])
+    # the resumed collector's trajectory ids (from 0 again) were shifted past the stored ones
+    buffer = script.build_replay_buffer(OmegaConf.create(resumed_config), run_dir)
+    buffer.loads(run_dir / "replay")
+    ids = buffer.storage[: len(buffer)]["collector", "traj_ids"]
+    assert ids[-12:].unique().numel() == 1 and ids[-12:].min() > ids[:-12].max()
 
 
 def test_bf16_smoke_run_warns_without_native_bf16(tmp_path):
@@ -259,7 +275,9 @@ def test_a_non_finite_actor_loss_stops_the_run(tmp_path):
     stderr = run_failing(
         ["algo=dreamer", f"hydra.run.dir={tmp_path / 'run'}", *TINY, bad_weight], tmp_path
     )
-    assert re.search(r"non-finite actor loss \((-?inf|nan)\); nothing was updated", stderr)
+    assert re.search(
+        r"non-finite actor loss \((-?inf|nan)\); the run stops before the actor", stderr
+    )
 
 
 def test_unknown_algo_is_refused(tmp_path):
@@ -289,3 +307,42 @@ def test_pixel_smoke_run(tmp_path):
 def test_video_needs_pixels(tmp_path):
     stderr = run_failing(["video=true", f"hydra.run.dir={tmp_path / 'run'}", *TINY], tmp_path)
     assert "video=true needs obs=pixels" in stderr
+
+
+def test_replay_slices_stay_in_one_trajectory_of_interleaved_workers(tmp_path, script):
+    # worker A's episode (id 0) is cut by worker B's batch (id 1): stored A, B, A
+    cfg = OmegaConf.create({"replay_size": 100, "batch_length": 4, "batch_size": 16})
+    buffer = script.build_replay_buffer(cfg, tmp_path)
+    assert script.next_trajectory_id(buffer) == 0
+    for ids, done_at_end in (([0] * 6, False), ([1] * 6, True), ([0] * 4, True)):
+        done = torch.zeros(len(ids), 1, dtype=torch.bool)
+        done[-1] = done_at_end
+        batch = {("collector", "traj_ids"): torch.tensor(ids), ("next", "done"): done}
+        buffer.extend(TensorDict(batch, [len(ids)]))
+    for _ in range(20):
+        ids = buffer.sample().reshape(16, 4)["collector", "traj_ids"]
+        assert (ids == ids[:, :1]).all()  # never A's first part run on into B's episode
+    assert script.next_trajectory_id(buffer) == 2
+
+
+def test_episode_length_of_a_gym_task_counts_agent_steps(script):
+    pytest.importorskip("gymnasium")
+    from torchrl_dmwm import make_env
+
+    env = make_env("gym:Pendulum-v1", action_repeat=3)  # gymnasium's limit: 200 env steps
+    assert script.episode_length(env, 3) == 67
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (["eval_every=0"], "eval_every=0: must be >= 1"),
+        (["collect_interval=0", "checkpoint_every=-1"], "collect_interval=0, checkpoint_every=-1"),
+        (["batch_length=13"], "batch_length=13 is longer than an episode (12 agent steps)"),
+    ],
+)
+def test_bad_counts_are_refused_before_anything_runs(tmp_path, bad, message):
+    run_dir = tmp_path / "run"
+    stderr = run_failing(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *bad], tmp_path)
+    assert message in stderr
+    assert not (run_dir / "replay").exists()

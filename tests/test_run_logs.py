@@ -48,3 +48,12 @@ def test_a_row_that_is_not_step_value_raises_and_leaves_the_file(tmp_path):
     with pytest.raises(ValueError, match=r"kl.csv:2: expected 'step,value'"):
         set_aside_rows_after(tmp_path, 10)
     assert log.read_text() == "10,1.0\nstep,value\n20,2.0\n"
+
+
+def test_a_torn_last_line_is_set_aside_with_the_later_rows(tmp_path):
+    log = tmp_path / "scalars" / "kl.csv"
+    log.parent.mkdir()
+    log.write_text("10,1.0\n20,2.0\n3")  # killed while writing the step of the next row
+    assert set_aside_rows_after(tmp_path, 10) == tmp_path / "after_checkpoint_10"
+    assert log.read_text() == "10,1.0\n"
+    assert (tmp_path / "after_checkpoint_10" / "scalars" / "kl.csv").read_text() == "20,2.0\n3\n"

@@ -103,19 +103,21 @@ class DMWMAgent(nn.Module):
     def from_checkpoint(cls, checkpoint: dict | str | Path) -> DMWMAgent:
         """Rebuild an agent from :meth:`checkpoint`'s dict or a file holding it.
 
-        The file is ``torch.save(agent.checkpoint(), path)`` or the training script's
-        ``checkpoints/last.pt`` (the agent under key ``"agent"``).
+        The file (or the dict loaded from it) is ``torch.save(agent.checkpoint(), path)`` or the
+        training script's ``checkpoints/last.pt`` (the agent under key ``"agent"``).
 
         Raises:
             ValueError: if the checkpoint was written by an incompatible version, or the file
                 holds no agent.
         """
+        source = "the checkpoint dict"
         if not isinstance(checkpoint, dict):
-            path = checkpoint
-            checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-            checkpoint = checkpoint.get("agent", checkpoint) if isinstance(checkpoint, dict) else {}
-            if "init_kwargs" not in checkpoint:
-                raise ValueError(f"{path} holds no DMWMAgent checkpoint.")
+            source = checkpoint
+            checkpoint = torch.load(source, map_location="cpu", weights_only=False)
+            checkpoint = checkpoint if isinstance(checkpoint, dict) else {}
+        checkpoint = checkpoint.get("agent", checkpoint)
+        if "init_kwargs" not in checkpoint:
+            raise ValueError(f"{source} holds no DMWMAgent checkpoint.")
         if checkpoint.get("version") != CHECKPOINT_VERSION:
             raise ValueError(
                 f"agent checkpoint version {checkpoint.get('version')!r} is not supported "

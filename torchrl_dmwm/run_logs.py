@@ -21,8 +21,11 @@ def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
     Returns:
         The dir the set-aside rows were written to, ``None`` when there were none.
 
+    A last line without its newline was cut off by the kill: it is set aside as it is (the
+    logger would otherwise append the next row to it).
+
     Raises:
-        ValueError: a row that is not ``step,value`` (the file is left as it was).
+        ValueError: a complete row that is not ``step,value`` (the file is left as it was).
     """
     scalars = Path(log_dir) / "scalars"
     if not scalars.is_dir():
@@ -31,11 +34,15 @@ def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
     moved = False
     for path in sorted(scalars.rglob("*.csv")):
         kept, later = [], []
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
+        text = path.read_text()
+        lines = text.splitlines()
+        torn = [lines.pop() + "\n"] if text and not text.endswith("\n") else []
+        for number, line in enumerate(lines, start=1):
             head, sep, _ = line.partition(",")
             if not sep or not head.lstrip("-").isdigit():
                 raise ValueError(f"{path}:{number}: expected 'step,value', got {line!r}.")
             (later if int(head) > step else kept).append(line + "\n")
+        later += torn
         if not later:
             continue
         aside = aside_dir / "scalars" / path.relative_to(scalars)
