@@ -196,19 +196,23 @@ def build_collector(cfg, env, policy, *, seed, frames_per_episode, total_frames,
     )
 
 
-def build_logger(cfg: DictConfig, run_dir: Path):
+def build_logger(cfg: DictConfig, run_dir: Path, saved_state: dict | None = None):
     """TorchRL logger in ``run_dir/logs`` (``None`` for ``logger=none``).
 
     The csv logger writes videos as mp4 when torchcodec is installed, else as ``.pt`` uint8
-    tensors (``get_logger`` would insist on mp4).
+    tensors (``get_logger`` would insist on mp4). ``saved_state`` (a resumed run's
+    ``logger.state_dict()``) continues the same wandb run / tensorboard log.
     """
     if cfg.logger == "none":
         return None
     if cfg.logger == "csv":
         mp4 = importlib.util.find_spec("torchcodec") is not None
         return CSVLogger("logs", log_dir=str(run_dir), video_format="mp4" if mp4 else "pt")
+    if saved_state is not None:  # the run dir may have moved since
+        saved_state = {**saved_state, "log_dir": str(run_dir)}
     return get_logger(
         cfg.logger,
+        state_dict=saved_state,
         logger_name=str(run_dir),
         # tensorboard writes to run_dir/logs; wandb names the run
         experiment_name="logs" if cfg.logger == "tensorboard" else f"{run_dir.name}",
@@ -261,7 +265,9 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
     return metrics, episodes
 
 
-def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer):
+def save_checkpoint(
+    run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer, logger
+):
     """Refresh the replay buffer's state on disk, then write ``checkpoints/last.pt`` atomically.
 
     The replay data (memmaps) is written in place as it is collected; its small metadata files
@@ -290,6 +296,8 @@ def save_checkpoint(run_dir, *, agent, optimizers, counters, eval_history, cfg, 
             "random": random.getstate(),
         },
         "config": OmegaConf.to_container(cfg, resolve=True),
+        # wandb's run id (tensorboard's dir): a resume logs on into the same run
+        "logger": None if cfg.logger in ("csv", "none") else logger.state_dict(),
         "replay_metadata": {
             str(p.relative_to(replay_dir)): p.read_bytes()
             for p in replay_dir.rglob("*")
@@ -520,7 +528,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         if cfg.logger == "csv" and (aside := set_aside_rows_after(logs, counters["env_steps"])):
             print(f"resume: csv rows logged after the checkpoint moved to {aside}")
 
-    logger = build_logger(cfg, run_dir)
+    logger = build_logger(cfg, run_dir, state.get("logger") if state is not None else None)
 
     def log(metrics: dict) -> None:
         if logger is not None:
@@ -606,6 +614,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             eval_history=eval_history,
             cfg=cfg,
             replay_buffer=replay_buffer,
+            logger=logger,
         )
 
     progress = None

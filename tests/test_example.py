@@ -346,3 +346,19 @@ def test_bad_counts_are_refused_before_anything_runs(tmp_path, bad, message):
     stderr = run_failing(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *bad], tmp_path)
     assert message in stderr
     assert not (run_dir / "replay").exists()
+
+
+@pytest.mark.parametrize("logger", ["wandb", "tensorboard"])
+def test_a_resumed_run_logs_on_into_the_same_wandb_run_or_tensorboard_dir(tmp_path, logger):
+    pytest.importorskip(logger)
+    run_dir = tmp_path / "run"
+    run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, f"logger={logger}"], tmp_path)
+    saved = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)["logger"]
+    run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
+    resumed = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)["logger"]
+    if logger == "wandb":  # offline: one dir per process, both of the same run id
+        assert resumed["local"]["id"] == saved["local"]["id"]
+        runs = sorted((run_dir / "wandb").glob("offline-run-*"))
+        assert len(runs) == 2 and all(r.name.endswith(saved["local"]["id"]) for r in runs)
+    else:
+        assert len(list((run_dir / "logs").glob("events.out.tfevents.*"))) == 2
