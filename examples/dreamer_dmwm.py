@@ -146,7 +146,8 @@ def build_replay_buffer(cfg: DictConfig, run_dir: Path) -> TensorDictReplayBuffe
 
     Trajectories are told apart by the collector's trajectory ids, not by ``done``: the batches
     of several ``multi_async`` workers are stored one after the other, and one worker's
-    unfinished episode must not run on into another worker's.
+    unfinished episode must not run on into another worker's. Slices are ``batch_length`` long
+    (strict), so an episode that ends sooner (early termination) is stored but never sampled.
     """
     return TensorDictReplayBuffer(
         storage=LazyMemmapStorage(cfg.replay_size, scratch_dir=run_dir / "replay" / "storage"),
