@@ -215,11 +215,12 @@ def build_logger(cfg: DictConfig, run_dir: Path, saved_state: dict | None = None
         cfg.logger,
         state_dict=saved_state,
         logger_name=str(run_dir),
-        # tensorboard writes to run_dir/logs; wandb names the run
-        experiment_name="logs" if cfg.logger == "tensorboard" else f"{run_dir.name}",
+        # tensorboard writes to run_dir/logs; wandb names the run after its dir
+        experiment_name="logs" if cfg.logger == "tensorboard" else run_dir.name,
         wandb_kwargs={
             "mode": cfg.wandb_mode,
             "project": "torchrl_dmwm",
+            "group": f"{cfg.env}/{cfg.algo}",
             "config": OmegaConf.to_container(cfg, resolve=True),
         },
     )
