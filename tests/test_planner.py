@@ -141,7 +141,10 @@ class TestGradMPC:
         env = make_env("cartpole-swingup", max_episode_steps=4, seed=0)
         wm = DMWMWorldModel.from_env(env, **SIZES)
         planner = GradMPCPlanner(
-            DMWMImaginationEnv(wm), num_candidates=8, planning_horizon=3, optim_steps=2
+            DMWMImaginationEnv.from_world_model(wm, env),
+            num_candidates=8,
+            planning_horizon=3,
+            optim_steps=2,
         )
         policy = make_policy(wm, planner, env.action_spec, exploration_noise=0.0)
         env.append_transform(policy.make_tensordict_primer())
@@ -189,3 +192,15 @@ def test_plans_under_inference_mode_as_under_no_grad():
     with torch.inference_mode():
         action = planner(td.clone())["action"]
     torch.testing.assert_close(action, expected)
+
+
+def test_a_planner_within_other_bounds_than_the_env_is_refused():
+    from torchrl.data import Bounded
+
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    planner = GradMPCPlanner(DMWMImaginationEnv(wm), num_candidates=4, planning_horizon=2)
+    pendulum = Bounded(-2.0, 2.0, shape=(1,))
+    with pytest.raises(ValueError, match=r"plans within \[\[-1.0\], \[1.0\]\].*\[\[-2.0\]"):
+        make_policy(wm, planner, pendulum, exploration_noise=0.0)
+    bounded = GradMPCPlanner(DMWMImaginationEnv(wm, action_spec=pendulum), num_candidates=4)
+    make_policy(wm, bounded, pendulum, exploration_noise=0.0)  # the same bounds: accepted

@@ -1,5 +1,6 @@
 import pytest
 import torch
+from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 from torchrl.envs import DoubleToFloat, GymEnv, InitTracker, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -59,6 +60,15 @@ class TestPolicy:
             a1 = policy(td.clone())["action"]
             a2 = policy(td.clone())["action"]
         torch.testing.assert_close(a1, a2)
+        # the posterior filter (encoder, posterior) takes the mean under the other types too
+        filter_posterior = TensorDictSequential(*policy.module[:2])
+        for other in (ExplorationType.MODE, ExplorationType.MEAN, ExplorationType.MEDIAN):
+            with set_exploration_type(other):
+                s1, s2 = (
+                    filter_posterior(td.clone())["state"],
+                    filter_posterior(td.clone())["state"],
+                )
+            torch.testing.assert_close(s1, s2)
         with set_exploration_type(ExplorationType.RANDOM):
             noisy = torch.stack([policy(td.clone())["action"] for _ in range(20)])
         assert noisy.std() > 0.5

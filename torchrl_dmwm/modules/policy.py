@@ -21,7 +21,7 @@ from torch import nn
 from torchrl.data import TensorSpec, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
-from torchrl.modules import AdditiveGaussianModule
+from torchrl.modules import AdditiveGaussianModule, MPCPlannerBase
 
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
@@ -44,7 +44,11 @@ class _ActingEncoder(nn.Module):
 
 
 class _PosteriorFilter(nn.Module):
-    """Posterior state: a sample when exploring, the mean under a deterministic exploration type."""
+    """Posterior state: a sample when exploring, else the mean.
+
+    Exploring is ``ExplorationType.RANDOM`` or unset, as for TorchRL's exploration modules; any
+    other type (deterministic, mode, mean, median) takes the mean.
+    """
 
     def __init__(self, posterior: nn.Module):
         super().__init__()
@@ -52,9 +56,9 @@ class _PosteriorFilter(nn.Module):
 
     def forward(self, belief: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
         mean, _, sample = self.posterior(belief, embedding)
-        if exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MEAN):
-            return mean
-        return sample
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            return sample
+        return mean
 
 
 class _NextBelief(TensorDictModuleBase):
@@ -81,6 +85,27 @@ class _NextBelief(TensorDictModuleBase):
         return tensordict
 
 
+def _check_planner_bounds(actor: nn.Module, action_spec: TensorSpec) -> None:
+    """A planner (``MPCPlannerBase``) must plan within the env's action bounds, not ±1's.
+
+    Raises:
+        ValueError: the planner's imagination env has other action bounds than ``action_spec``.
+    """
+    if not isinstance(actor, MPCPlannerBase) or not hasattr(action_spec, "space"):
+        return
+    planned = actor.env.action_spec_unbatched.space
+    for name in ("low", "high"):
+        wanted = getattr(action_spec.space, name).cpu()
+        bound = torch.broadcast_to(getattr(planned, name).cpu(), wanted.shape)
+        if not torch.equal(bound, wanted):
+            raise ValueError(
+                f"the planner's imagination env plans within [{planned.low.tolist()}, "
+                f"{planned.high.tolist()}], but the action spec's bounds are "
+                f"[{action_spec.space.low.tolist()}, {action_spec.space.high.tolist()}]: build "
+                f"it with DMWMImaginationEnv.from_world_model(world_model, env)."
+            )
+
+
 class DMWMPolicy(TensorDictSequential):
     """Collector-ready policy: filter → actor → exploration noise → next belief.
 
@@ -105,6 +130,7 @@ class DMWMPolicy(TensorDictSequential):
                 f"action spec has {action_spec.shape[-1]} dims but the world model was built "
                 f"for {world_model.action_dim}."
             )
+        _check_planner_bounds(actor, action_spec)
         modules = [
             TensorDictModule(
                 _ActingEncoder(world_model.encoder),

@@ -62,7 +62,7 @@ class GradMPCPlanner(MPCPlannerBase):
         action_key: where the action is written.
 
     Examples:
-        >>> imagination = DMWMImaginationEnv(world_model)  # doctest: +SKIP
+        >>> imagination = DMWMImaginationEnv.from_world_model(world_model, env)  # doctest: +SKIP
         >>> planner = GradMPCPlanner(imagination, num_candidates=64)  # doctest: +SKIP
         >>> policy = make_policy(world_model, planner, env.action_spec)  # doctest: +SKIP
     """
