@@ -217,6 +217,9 @@ class TestMetrics:
         torch.testing.assert_close(a, b)
         sampled = filter_posterior(agent.world_model, episodes, sample=True)
         assert sampled["next", "features"].shape == a.shape
+        # [..., T] episodes: a [1, 3, T] batch filters as the [3, T] one
+        grid = filter_posterior(agent.world_model, episodes.unsqueeze(0))["next", "features"]
+        torch.testing.assert_close(grid[0], a)
 
     def test_regularisers_and_global_chain(self, trained):
         agent, episodes = trained

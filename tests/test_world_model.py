@@ -240,6 +240,11 @@ class TestWorldModel:
         torch.testing.assert_close(out["belief"], belief)
         nested = wm.prior_step(out_prefix=("next",))(td.clone())
         torch.testing.assert_close(nested["next", "belief"], belief)
+        # [B, T] and [] starts: the same transition as the flat batch
+        grid = step(td[:6].clone().reshape(2, 3))
+        torch.testing.assert_close(grid["state"], mean[:6].reshape(2, 3, -1))
+        torch.testing.assert_close(grid["belief"], belief[:6].reshape(2, 3, -1))
+        torch.testing.assert_close(step(td[0].clone())["belief"], belief[0])
 
 
 class TestPixels:

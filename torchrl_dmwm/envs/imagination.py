@@ -22,6 +22,7 @@ from torchrl.envs.model_based.dreamer import DreamerEnv
 from torchrl.modules import WorldModelWrapper
 
 from torchrl_dmwm.modules.observation import postprocess_pixels
+from torchrl_dmwm.modules.rssm import prior_step
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 __all__ = ["DMWMImaginationEnv", "decode_imagination"]
@@ -286,19 +287,8 @@ class DMWMImaginationEnv(DreamerEnv):
                 f"{type(self).__name__}: 'action' has shape {tuple(action.shape)}, expected "
                 f"{(*batch, self.action_dim)} (the batch size + the world model's action dim)."
             )
-        # TorchRL's GRUCell takes [N, ...] only: flatten any [B, T, ...] batch for the prior.
-        flat = (-1,) if len(batch) != 1 else None
-        if flat is not None:
-            state, belief = (
-                state.reshape(*flat, self.state_dim),
-                belief.reshape(*flat, self.belief_dim),
-            )
-            action = action.reshape(*flat, action.shape[-1])
-        prior_mean, _, prior_state, belief = self.prior(state, belief, action)
+        prior_mean, _, prior_state, belief = prior_step(self.prior, state, belief, action)
         state = prior_state if self.sample else prior_mean
-        if flat is not None:
-            state = state.reshape(*batch, self.state_dim)
-            belief = belief.reshape(*batch, self.belief_dim)
         out = self._latent_td(state, belief, batch)
         out.set("reward", self.reward_net(state, belief).float())
         if self.terminate:

@@ -35,6 +35,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_dmwm.evaluation.episodes import MASK_KEY
 from torchrl_dmwm.modules.logic import LINN
 from torchrl_dmwm.modules.observation import preprocess_pixels
+from torchrl_dmwm.modules.rssm import prior_step
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 __all__ = [
@@ -154,7 +155,7 @@ def filter_posterior(
         for t in range(steps):
             if keep is not None:
                 state, belief = state * keep[..., t, :], belief * keep[..., t, :]
-            _, _, _, belief = world_model.prior(state, belief, action[..., t, :])
+            _, _, _, belief = prior_step(world_model.prior, state, belief, action[..., t, :])
             state, _, _ = world_model.posterior(belief, embedding[..., t, :])
             states.append(state)
             beliefs.append(belief)

@@ -11,7 +11,7 @@ from torchrl_dmwm.modules.observation import (
     preprocess_pixels,
 )
 from torchrl_dmwm.modules.policy import DMWMPolicy, make_policy
-from torchrl_dmwm.modules.rssm import RSSMPosteriorRollout, RSSMPriorStep
+from torchrl_dmwm.modules.rssm import RSSMPosteriorRollout, RSSMPriorStep, prior_step
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 __all__ = [
@@ -30,4 +30,5 @@ __all__ = [
     "make_value",
     "postprocess_pixels",
     "preprocess_pixels",
+    "prior_step",
 ]

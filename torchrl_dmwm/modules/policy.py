@@ -23,6 +23,7 @@ from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule, MPCPlannerBase
 
+from torchrl_dmwm.modules.rssm import prior_step
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 
@@ -80,7 +81,9 @@ class _NextBelief(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is not None:
             state = state * (~is_init).to(state.dtype)
-        belief = self.prior(state, tensordict.get("belief"), tensordict.get("action"))[3]
+        belief = prior_step(self.prior, state, tensordict.get("belief"), tensordict.get("action"))[
+            3
+        ]
         tensordict.set(("next", "belief"), belief)
         return tensordict
 

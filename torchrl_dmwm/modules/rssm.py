@@ -6,7 +6,9 @@ and prior ``p(z_t | h_t)``) and ``RSSMPosterior`` (``q(z_t | h_t, o_t)``). What 
 - :class:`RSSMPosteriorRollout`, a rollout over a ``[..., T]`` replay slice on plain tensors (no
   per-step TensorDict traffic) that resets belief and state to zero where ``is_init`` is set, so
   an episode boundary inside a slice does not leak the previous episode's latent state;
-- :class:`RSSMPriorStep`, the prior-only transition for imagination and planning.
+- :class:`RSSMPriorStep`, the prior-only transition for imagination and planning, and
+  :func:`prior_step`, one prior transition on tensors of any leading batch shape (TorchRL's GRU
+  cell takes at most one batch dim).
 """
 
 from __future__ import annotations
@@ -22,6 +24,21 @@ def _require(tensordict: TensorDictBase, key, owner: str) -> torch.Tensor:
     if value is None:
         raise KeyError(f"{owner}: the input TensorDict has no entry {key!r}.")
     return value
+
+
+def prior_step(
+    prior: RSSMPrior, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``prior(state, belief, action)`` (Eq. 1's transition) for any batch shape, ``[]`` too.
+
+    Returns:
+        ``(prior_mean, prior_std, prior_state, next_belief)``, each ``[*batch, dim]``.
+    """
+    batch = state.shape[:-1]
+    if len(batch) == 1:
+        return prior(state, belief, action)
+    flat = (x.reshape(-1, x.shape[-1]) for x in (state, belief, action))
+    return tuple(out.reshape(*batch, out.shape[-1]) for out in prior(*flat))
 
 
 class RSSMPosteriorRollout(TensorDictModuleBase):
@@ -169,7 +186,9 @@ class RSSMPriorStep(TensorDictModuleBase):
         """Step the prior and write its outputs."""
         name = type(self).__name__
         state, belief, action = (_require(tensordict, key, name) for key in self.in_keys)
-        prior_mean, prior_std, prior_state, next_belief = self.prior(state, belief, action)
+        prior_mean, prior_std, prior_state, next_belief = prior_step(
+            self.prior, state, belief, action
+        )
         if not self.sample:
             prior_state = prior_mean
         for key, value in zip(
