@@ -347,6 +347,13 @@ class TestBadInput:
         with pytest.raises(ValueError, match="actions"):
             DMWMLoss(wm, LINN(wm.feature_dim, 3, logic_dim=8, depth=2))
 
+    def test_mismatched_actor_raises(self):
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        linn = LINN(wm.feature_dim, 2, logic_dim=8, depth=2)
+        actor = make_actor(Bounded(-1.0, 1.0, (3,)), state_dim=4, belief_dim=16, num_cells=16)
+        with pytest.raises(ValueError, match="actor's action has 3 dims but the world model was"):
+            DMWMLoss(wm, linn, actor=actor)
+
 
 class TestTraining:
     def test_reset_parameters_recursive(self):

@@ -88,3 +88,14 @@ def test_bad_batches_are_named():
             replay_value_loss(value, replay_batch().exclude(("next", key)), gamma=0.9, lmbda=0.9)
     with pytest.raises(ValueError, match="L >= 2"):
         replay_value_loss(value, replay_batch(length=1), gamma=0.9, lmbda=0.9)
+
+
+def test_a_renamed_reward_is_read_from_its_key():
+    value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+    batch = replay_batch()
+    renamed = batch.clone().rename_key_(("next", "reward"), ("next", "env_reward"))
+    expected = replay_value_loss(value, batch, gamma=0.9, lmbda=0.9)
+    got = replay_value_loss(value, renamed, gamma=0.9, lmbda=0.9, reward_key="env_reward")
+    torch.testing.assert_close(got, expected)
+    with pytest.raises(KeyError, match="no \\('next', 'reward'\\) entry"):
+        replay_value_loss(value, renamed, gamma=0.9, lmbda=0.9)

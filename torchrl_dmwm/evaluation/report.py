@@ -204,7 +204,7 @@ def _consistency(runs: Sequence[dict]) -> dict[int, tuple[float, float, int, str
 
 
 def _open_loop(runs: Sequence[dict]) -> dict | None:
-    """Per-step error pooled over seeds: mean of the run means, std of the episode mixture."""
+    """Per-step error pooled over seeds: episode-weighted mean, std of the episode mixture."""
     entries = [
         r["evaluation"]["open_loop"] for r in runs if (r["evaluation"] or {}).get("open_loop")
     ]

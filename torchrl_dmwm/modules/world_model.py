@@ -4,8 +4,10 @@ Encoder → RSSM posterior rollout → decoder, plus reward (and optional contin
 ``[..., T]`` replay slice with TorchRL's Dreamer keys. It subclasses TorchRL's
 ``WorldModelWrapper`` with the same two-part layout as TorchRL's Dreamer world model
 (``[0]`` = transition model ending with the decoder, ``[1]`` = reward model), so TorchRL's
-``DreamerModelLoss`` accepts it as it is. It also writes ``("next", "features") = cat(belief,
-state)``, the input of System 2 (LINN).
+``DreamerModelLoss`` runs on it once its keys point at the model's targets:
+``loss.set_keys(pixels=f"{obs_key}_target", reco_pixels=f"reco_{obs_key}")`` (its defaults
+compare the raw uint8 pixels with the decoder's [-0.5, 0.5] output). It also writes
+``("next", "features") = cat(belief, state)``, the input of System 2 (LINN).
 """
 
 from __future__ import annotations

@@ -59,7 +59,8 @@ class DMWMLoss(LossModule):
       LINN's negatives) of
       ``imagination_horizon``-step prior rollouts from detached posterior starts under the given
       actor (actions detached, actor and LINN frozen): gradient into the transition model (prior
-      MLPs + GRU) only (Algorithm 1). Absent when no actor is given.
+      MLPs + GRU) only (Algorithm 1). Absent (with ``consistency_imagination``) when no actor is
+      given or ``feedback_imagination_weight`` is 0.
     - detached metrics: ``kl`` (before free nats), ``reco_error`` (per-element MSE),
       ``consistency_posterior``, ``consistency_imagination``, ``global_chain``, ``logic_r1`` …
       ``logic_r14``, ``logic_depth_0`` … and ``logic_l2``.
@@ -227,6 +228,13 @@ class DMWMLoss(LossModule):
         self.check_finite = check_finite
         # The actor is used frozen and must not be counted among this loss' parameters.
         self.__dict__["actor"] = actor
+        spec = getattr(actor, "spec", None)
+        action_dim = spec["action"].shape[-1] if spec is not None and "action" in spec else None
+        if action_dim is not None and action_dim != world_model.action_dim:
+            raise ValueError(
+                f"DMWMLoss: the actor's action has {action_dim} dims but the world model was "
+                f"built for {world_model.action_dim}."
+            )
         if actor is None and feedback_imagination_weight != 0:
             # A logged message, not a Python warning: the default path stays warning-free.
             _LOGGER.warning(

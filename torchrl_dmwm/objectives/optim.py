@@ -38,6 +38,8 @@ class DMWMOptimizers:
             chance discrimination after 1000 steps where Adam at 1e-3 learns.
         logic_lr: LINN learning rate; ``None`` is 1e-2 for SGD and 1e-3 for Adam.
         logic_weight_decay: LINN weight decay, the parameter part of Eq. 13 (β_ℓ2 = 1e-5).
+            It is torch's coupled ``weight_decay`` (gradient ``β θ``, i.e. ``(β/2)‖θ‖²``, half
+            of Eq. 13's ``β‖θ‖²``), added to the gradient before Adam's scaling as well.
         transition_lr: learning rate of the imagination feedback on the transition model.
         transition_eps: its Adam epsilon.
         grad_clip: gradient-norm clip of every group (Table 3: 100).

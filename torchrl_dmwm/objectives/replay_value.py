@@ -25,6 +25,9 @@ def replay_value_loss(
     gamma: float,
     lmbda: float,
     value_key="state_value",
+    reward_key="reward",
+    done_key="done",
+    terminated_key="terminated",
 ) -> torch.Tensor:
     """Mean squared error of ``v`` on replayed posterior states against their TD(λ) returns.
 
@@ -40,6 +43,9 @@ def replay_value_loss(
         gamma: discount.
         lmbda: λ of the returns.
         value_key: the entry ``value`` writes.
+        reward_key: the reward under ``"next"`` (as ``DMWMLoss.set_keys(reward=...)``).
+        done_key: the done flag under ``"next"``.
+        terminated_key: the termination flag under ``"next"`` (``done_key``'s where absent).
 
     Returns:
         The loss, a scalar, averaged over ``B × (L − 1)`` states.
@@ -55,7 +61,7 @@ def replay_value_loss(
             f"replay_value_loss: the batch has no ('next', {missing[0]!r}) entry; run the "
             "world-model loss on it first (it writes the posterior states)."
         )
-    missing = [k for k in ("reward", "done") if k not in nxt.keys()]
+    missing = [k for k in (reward_key, done_key) if k not in nxt.keys(include_nested=True)]
     if missing:
         raise KeyError(
             f"replay_value_loss: the batch has no ('next', {missing[0]!r}) entry; store the "
@@ -63,8 +69,8 @@ def replay_value_loss(
         )
     states = nxt.select(*value.in_keys).detach()
     values = value(states).get(value_key)
-    reward, done = nxt.get("reward"), nxt.get("done")
-    terminated = nxt.get("terminated", done)
+    reward, done = nxt.get(reward_key), nxt.get(done_key)
+    terminated = nxt.get(terminated_key, done)
     with torch.no_grad():
         target = td_lambda_return_estimate(
             gamma,

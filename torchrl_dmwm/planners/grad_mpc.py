@@ -127,7 +127,11 @@ class GradMPCPlanner(MPCPlannerBase):
     def imagined_return(
         self, state: torch.Tensor, belief: torch.Tensor, actions: torch.Tensor
     ) -> torch.Tensor:
-        """``sum_k gamma^k r(s_{k+1}) (+ gamma^H v(s_H))`` of ``actions [..., H, A]``, ``[...]``."""
+        """``sum_k gamma^k r(s_{k+1}) (+ gamma^H v(s_H))`` of ``actions [..., H, A]``, ``[...]``.
+
+        Predicted terminations (a continuation head) are not used: every imagined step counts,
+        as in Algorithm 2.
+        """
         prior, reward_net = self.env.prior, self.env.reward_net
         batch = actions.shape[:-2]  # GRUCell takes one batch dim: flatten, then restore
         state, belief = state.reshape(-1, state.shape[-1]), belief.reshape(-1, belief.shape[-1])
