@@ -689,6 +689,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         record_eval()
     checkpoint()
     write_summary(run_dir, cfg, counters, eval_history, counters["wall_time_s"])
+    if logger is not None:
+        logger.close()  # wandb finishes its run here, before the script prints its result
     return {"run_dir": str(run_dir), **counters, "final_return": eval_history[-1]["return_mean"]}
 
 
