@@ -81,9 +81,8 @@ class _NextBelief(TensorDictModuleBase):
         is_init = tensordict.get("is_init", None)
         if is_init is not None:
             state = state * (~is_init).to(state.dtype)
-        belief = prior_step(self.prior, state, tensordict.get("belief"), tensordict.get("action"))[
-            3
-        ]
+        belief, action = tensordict.get("belief"), tensordict.get("action")
+        _, _, _, belief = prior_step(self.prior, state, belief, action)
         tensordict.set(("next", "belief"), belief)
         return tensordict
 
