@@ -66,7 +66,7 @@ from torchrl_dmwm.envs import (  # noqa: E402
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
-from torchrl_dmwm.run_logs import set_aside_rows_after  # noqa: E402
+from torchrl_dmwm.run_logs import purge_tensorboard_after, set_aside_rows_after  # noqa: E402
 
 register_configs()
 
@@ -531,6 +531,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             print(f"resume: csv rows logged after the checkpoint moved to {aside}")
 
     logger = build_logger(cfg, run_dir, state.get("logger") if state is not None else None)
+    if state is not None and cfg.logger == "tensorboard":
+        purge_tensorboard_after(logger.experiment, counters["env_steps"])
 
     def log(metrics: dict) -> None:
         if logger is not None:

@@ -57,3 +57,29 @@ def test_a_torn_last_line_is_set_aside_with_the_later_rows(tmp_path):
     assert set_aside_rows_after(tmp_path, 10) == tmp_path / "after_checkpoint_10"
     assert log.read_text() == "10,1.0\n"
     assert (tmp_path / "after_checkpoint_10" / "scalars" / "kl.csv").read_text() == "20,2.0\n3\n"
+
+
+def test_a_resumed_tensorboard_log_hides_the_events_after_the_checkpoint(tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    from torchrl.record.loggers import TensorboardLogger
+
+    from torchrl_dmwm.run_logs import purge_tensorboard_after
+
+    killed = TensorboardLogger("logs", log_dir=str(tmp_path))  # checkpoint at 20, killed at 40
+    for step in (10, 20, 30, 40):
+        killed.log_scalar("eval/return", float(step), step=step)
+    killed.experiment.close()
+    resumed = TensorboardLogger("logs", log_dir=str(tmp_path))
+    purge_tensorboard_after(resumed.experiment, 20)
+    for step in (30, 40, 50):
+        resumed.log_scalar("eval/return", -float(step), step=step)
+    resumed.experiment.close()
+    events = EventAccumulator(str(tmp_path / "logs")).Reload().Scalars("eval/return")
+    assert [(e.step, e.value) for e in events] == [
+        (10, 10),
+        (20, 20),
+        (30, -30),
+        (40, -40),
+        (50, -50),
+    ]

@@ -1,9 +1,14 @@
-"""Keep a resumed run's csv scalar logs consistent with its checkpoint.
+"""Keep a resumed run's scalar logs consistent with its checkpoint.
 
-TorchRL's ``CSVLogger`` appends ``step,value`` rows to ``<log_dir>/scalars/<name>.csv``. A run
-stopped between two checkpoints has logged rows past its last checkpoint; resuming replays those
-env steps and would append a second, different row for each of them. Before resuming, those rows
-are moved (not deleted) to ``<log_dir>/after_checkpoint_<step>/scalars/<name>.csv``.
+A run stopped between two checkpoints has logged rows past its last checkpoint; resuming replays
+those env steps and would log a second, different value for each of them.
+
+- csv (TorchRL's ``CSVLogger`` appends ``step,value`` rows to ``<log_dir>/scalars/<name>.csv``):
+  before resuming, those rows are moved (not deleted) to
+  ``<log_dir>/after_checkpoint_<step>/scalars/<name>.csv``.
+- tensorboard: the resumed writer starts its event file with a session-start event at the first
+  step after the checkpoint, which TensorBoard reads as "hide the events of the earlier files
+  from this step on" (what ``SummaryWriter(purge_step=...)`` writes; the events stay on disk).
 """
 
 from __future__ import annotations
@@ -54,3 +59,19 @@ def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
         tmp.replace(path)  # atomic: the log is either the old or the trimmed file
         moved = True
     return aside_dir if moved else None
+
+
+def purge_tensorboard_after(writer, step: int) -> None:
+    """Hide the events an earlier writer logged after ``step`` (TensorBoard's purge).
+
+    Args:
+        writer: the resumed run's ``torch.utils.tensorboard.SummaryWriter`` (TorchRL's
+            ``TensorboardLogger.experiment``), before it logs anything.
+        step: the checkpoint's env-step counter; events at larger steps in the run's earlier
+            event files are no longer shown.
+    """
+    from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+
+    start = Event(step=step + 1, session_log=SessionLog(status=SessionLog.START))
+    writer.file_writer.add_event(start)
+    writer.flush()
