@@ -5,6 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
+from torchrl.modules import Actor
 from torchrl.objectives import DreamerModelLoss
 
 from torchrl_dmwm.modules.actor_critic import make_actor
@@ -353,6 +354,15 @@ class TestBadInput:
         actor = make_actor(Bounded(-1.0, 1.0, (3,)), state_dim=4, belief_dim=16, num_cells=16)
         with pytest.raises(ValueError, match="actor's action has 3 dims but the world model was"):
             DMWMLoss(wm, linn, actor=actor)
+
+    def test_actor_without_a_spec_is_accepted(self):
+        # TorchRL's Actor fills a missing spec in as Composite(action=None)
+        wm = DMWMWorldModel((5,), 2, **SIZES)
+        linn = LINN(wm.feature_dim, 2, logic_dim=8, depth=2)
+        net = torch.nn.Linear(4, 2)
+        actor = Actor(net, in_keys=["state"])
+        assert actor.spec["action"] is None
+        assert DMWMLoss(wm, linn, actor=actor).actor is actor
 
 
 class TestTraining:

@@ -44,7 +44,8 @@ def reference_loss(value, batch, gamma, lmbda):
         following = targets[t]
     target = torch.stack(targets, 1)
     values = value(nxt.select("state", "belief").clone())["state_value"]
-    return (values[:, :-1] - target).square().mean()
+    kept = ~nxt["done"][:, :-1]  # an episode's last state: its return is not in the slice
+    return (values[:, :-1] - target)[kept].square().mean()
 
 
 @pytest.mark.parametrize("terminated_at", [None, 3])
@@ -56,6 +57,22 @@ def test_matches_a_per_step_reference(terminated_at, lmbda):
     got = replay_value_loss(value, batch, gamma=0.9, lmbda=lmbda)
     expected = reference_loss(value, batch, gamma=0.9, lmbda=lmbda)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_returns_stay_inside_their_episode_when_a_slice_crosses_one():
+    # episode 1 ends at step 1 (o_2 is its last observation), episode 2 starts at step 2 and
+    # earns 100 at step 3: no state of episode 1 may be regressed towards it
+    value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+    for p in value.parameters():
+        torch.nn.init.zeros_(p)  # v = 0 everywhere
+    batch = replay_batch(batch=1, length=4)
+    batch["next", "reward"] = torch.tensor([0.0, 0.0, 0.0, 100.0]).view(1, 4, 1)
+    for truncated in (False, True):
+        batch["next", "done"][0, 1] = True
+        batch["next", "terminated"][0, 1] = not truncated
+        loss = replay_value_loss(value, batch, gamma=0.9, lmbda=0.95)
+        # kept: v(s_0) -> r_1 + 0.9 v(s_1) = 0 and v(s_2) -> r_3 = 100; s_1 is left out
+        torch.testing.assert_close(loss, torch.tensor(100.0**2 / 2))
 
 
 def test_gradient_reaches_the_value_only_and_fits_the_returns():

@@ -15,6 +15,7 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torch.distributions import Normal, kl_divergence
+from torchrl.data import Composite
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import hold_out_net
@@ -228,8 +229,9 @@ class DMWMLoss(LossModule):
         self.check_finite = check_finite
         # The actor is used frozen and must not be counted among this loss' parameters.
         self.__dict__["actor"] = actor
-        spec = getattr(actor, "spec", None)
-        action_dim = spec["action"].shape[-1] if spec is not None and "action" in spec else None
+        spec = getattr(actor, "spec", None)  # TorchRL's Actor without a spec: {"action": None}
+        action_spec = spec.get("action", None) if isinstance(spec, Composite) else None
+        action_dim = action_spec.shape[-1] if action_spec is not None else None
         if action_dim is not None and action_dim != world_model.action_dim:
             raise ValueError(
                 f"DMWMLoss: the actor's action has {action_dim} dims but the world model was "

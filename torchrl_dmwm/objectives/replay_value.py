@@ -35,7 +35,9 @@ def replay_value_loss(
     ``[B, L]`` replay batch (``s_t`` after observation ``o_{t+1}``); the target of ``v(s_t)`` for
     ``t < L - 1`` is the λ-return of the real rewards ``("next", "reward")`` of the steps that
     follow, bootstrapped with ``v`` (held out of the gradient) and cut at terminations
-    (TorchRL's ``td_lambda_return_estimate``).
+    (TorchRL's ``td_lambda_return_estimate``). A slice may cross episodes: the last state of an
+    episode (``("next", done)`` set at ``t``) has no return inside its episode and is left out
+    of the mean, and the returns of the states before it stop at it.
 
     Args:
         value: the value network (a TensorDict module writing ``value_key``).
@@ -48,7 +50,8 @@ def replay_value_loss(
         terminated_key: the termination flag under ``"next"`` (``done_key``'s where absent).
 
     Returns:
-        The loss, a scalar, averaged over ``B × (L − 1)`` states.
+        The loss, a scalar, averaged over the ``B × (L − 1)`` states less the episodes' last
+        ones.
     """
     if batch.ndim < 1 or batch.shape[-1] < 2:
         raise ValueError(
@@ -80,4 +83,6 @@ def replay_value_loss(
             done[..., 1:, :],
             terminated[..., 1:, :],
         )
-    return (values[..., :-1, :].float() - target).square().mean()
+    within_episode = ~done[..., :-1, :]  # s_t's return would run on into the next episode
+    squared = (values[..., :-1, :].float() - target).square()
+    return (squared * within_episode).sum() / within_episode.sum().clamp_min(1)
