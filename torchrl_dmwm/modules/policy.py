@@ -2,8 +2,8 @@
 
 At every env step the policy embeds the new observation, updates the posterior
 ``q(z_t | h_t, o_t)`` from the belief carried over (which already holds the previous action),
-acts, adds Gaussian exploration noise (``ExplorationType.RANDOM`` or none set), projects the action
-onto the action spec, and computes the next belief ``h_{t+1} = f(h_t, z_t, a_t)`` from the
+acts, adds Gaussian exploration noise (``ExplorationType.RANDOM`` or none set), projects the
+action onto the action spec, and computes the next belief ``h_{t+1} = f(h_t, z_t, a_t)`` from the
 action actually executed (with ``z_t = 0`` at an episode's first step, as in training). The
 recurrent ``"state"`` / ``"belief"`` are declared with a ``TensorDictPrimer`` (zeros), so TorchRL
 collectors reset them at every episode start.
