@@ -237,6 +237,17 @@ def test_max_episode_steps_in_agent_steps():
     assert env.rollout(200, break_when_any_done=True).shape == (200,)
 
 
+@pytest.mark.parametrize(
+    "bad",
+    [{"max_episode_steps": 2.5}, {"max_episode_steps": True}, {"max_episode_steps": 0}]
+    + [{"action_repeat": 2.0}, {"from_pixels": True, "image_size": 63.5}],
+)
+def test_counts_must_be_positive_ints(bad):
+    name = next(iter(k for k in bad if k != "from_pixels"))
+    with pytest.raises(ValueError, match=f"{name} must be a positive int, got {bad[name]!r}"):
+        make_env("cartpole-swingup", **bad)
+
+
 def test_action_repeat_override_and_validation():
     env = make_env("cartpole-swingup", action_repeat=2)
     assert env.base_env.action_repeat == 2

@@ -35,8 +35,8 @@ from torchrl_dmwm.evaluation import (
     stack_episodes,
 )
 from torchrl_dmwm.evaluation.metrics import _spread
-from torchrl_dmwm.evaluation.report import FIGURES, main
-from torchrl_dmwm.evaluation.runs import play_checkpoint
+from torchrl_dmwm.evaluation.report import FIGURES, _return_curve, main
+from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint
 from torchrl_dmwm.modules.observation import postprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
@@ -355,7 +355,8 @@ def make_run(
         sizes = copy.deepcopy(SIZES)
         sizes["linn"]["depth"] = depth
         agent = DMWMAgent((5,), [-1.0], [1.0], **sizes)
-        torch.save({"agent": agent.checkpoint(), "env": dict(ENV), "step": 0}, run / "last.tmp")
+        state = {"agent": agent.checkpoint(), "env": dict(ENV), "config": config, "step": 0}
+        torch.save(state, run / "last.tmp")
         (run / "last.tmp").rename(run / "checkpoints" / "last.pt")
     return run
 
@@ -404,6 +405,34 @@ class TestRuns:
         assert actions.abs().max() <= 1 and not torch.allclose(actions, by_actor["action"][0])
         # the same env seed: the first observation is shared, the actions are the planner's
         assert torch.equal(by_planner["observation"][0, 0], by_actor["observation"][0, 0])
+
+    def test_a_dmwm_gd_run_is_evaluated_with_its_planner(self, tmp_path):
+        tiny = {"horizon": 2, "candidates": 4, "iterations": 1, "value_bootstrap": False}
+        config = {"planner": tiny, "actor_critic": {"gamma": 0.9}}
+        run = make_run(tmp_path, "dmwm_gd", 0, extra_config=config)
+        checkpoint = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
+        assert checkpoint_planner(checkpoint) is not None
+        agent = DMWMAgent.from_checkpoint(checkpoint)
+        planner = checkpoint_planner(checkpoint)(agent, _env())
+        assert (planner.planning_horizon, planner.num_candidates, planner.optim_steps) == (2, 4, 1)
+        assert planner.gamma == 0.9 and planner.value is None
+        torch.manual_seed(123)
+        before = torch.get_rng_state()
+        result = evaluate_run(run, n_episodes=1, horizons=(2,), starts_per_episode=2)
+        assert torch.equal(torch.get_rng_state(), before)  # the global generator is untouched
+        assert result["acting"] == "planner"
+        torch.manual_seed(10_000)  # evaluate_run seeds the candidates' draws with the env seed
+        _, by_planner = play_checkpoint(
+            checkpoint, 1, 10_000, acting=checkpoint_planner(checkpoint)
+        )
+        _, by_actor = play_checkpoint(checkpoint, 1, 10_000)
+        by = {"planner": by_planner, "actor": by_actor}
+        returns = {k: float(episode_returns(v)[0]) for k, v in by.items()}
+        assert result["returns"]["per_episode"] == pytest.approx([returns["planner"]])
+        assert returns["planner"] != returns["actor"]
+        ac_run = make_run(tmp_path, "dmwm_ac", 1)
+        ac = torch.load(ac_run / "checkpoints" / "last.pt", weights_only=False)
+        assert checkpoint_planner(ac) is None
 
     def test_find_runs_searches_sweep_dirs(self, tmp_path):
         a = make_run(
@@ -481,3 +510,22 @@ class TestRuns:
             _assert_png(out / FIGURES[name])
         assert not (out / FIGURES["heatmap"]).exists()  # nothing evaluated
         assert "0.605 ± 0.005" in text  # H=10 consistency from summary.json, over 2 seeds
+
+    def test_one_value_gets_no_spread(self, tmp_path):
+        # one seed per H: the sweep row is the bare mean, not "± 0.0"
+        for h in (15, 30):
+            make_run(tmp_path / "runs", "dmwm_ac", 0, horizon=h, checkpoint=False)
+        out = tmp_path / "report"
+        assert main([str(tmp_path / "runs"), "--out", str(out), "--no-eval"]) == 0
+        text = (out / "report.md").read_text()
+        assert "H=15: 30.0, H=30: 30.0" in text and "± 0.0" not in text
+
+    def test_return_curve_spread_only_where_two_seeds_reach(self):
+        def run(steps):
+            history = [{"env_steps": s, "return_mean": float(s), "return_std": 1.0} for s in steps]
+            return {"summary": {"eval_history": history}}
+
+        curve = _return_curve([run([1, 2, 3]), run([1, 2])], "env_steps")
+        np.testing.assert_array_equal(curve["mean"], [1, 2, 3])
+        np.testing.assert_array_equal(curve["std"][:2], [0, 0])
+        assert math.isnan(curve["std"][2])  # only the first seed reaches step 3

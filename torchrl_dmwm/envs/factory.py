@@ -319,6 +319,13 @@ def _make_dmc(name, *, from_pixels, image_size, action_repeat, device, max_episo
     return env, transforms
 
 
+def _positive_int(name: str, value) -> int:
+    """``value`` as an int, or a ValueError naming ``name`` (bools and floats are refused)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be a positive int, got {value!r}")
+    return int(value)
+
+
 def make_env(
     name: str,
     *,
@@ -383,15 +390,11 @@ def make_env(
         raise TypeError(f"name must be a str, got {type(name).__name__}")
     if action_repeat is None:
         action_repeat = default_action_repeat(name)
-    if isinstance(action_repeat, bool) or not isinstance(action_repeat, (int, np.integer)):
-        raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
-    if action_repeat < 1:
-        raise ValueError(f"action_repeat must be a positive int, got {action_repeat!r}")
-    if max_episode_steps is not None and max_episode_steps < 1:
-        raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps!r}")
-    if from_pixels and image_size < 1:
-        raise ValueError(f"image_size must be >= 1, got {image_size!r}")
-    action_repeat = int(action_repeat)
+    action_repeat = _positive_int("action_repeat", action_repeat)
+    if max_episode_steps is not None:
+        max_episode_steps = _positive_int("max_episode_steps", max_episode_steps)
+    if from_pixels:
+        image_size = _positive_int("image_size", image_size)
 
     myo_id = _myosuite_id(name)
     if name.startswith(_GYM_PREFIX):

@@ -43,6 +43,11 @@ combination becomes one run directory (``multirun/<date-time>/<job>_<overrides>`
     python -m torchrl_dmwm.evaluation.report multirun/*/* --out report/
 
 Add ``--episodes 100`` for the paper's 100 test episodes (slow on a CPU: the default is 10).
+``algo=dmwm_gd`` runs are evaluated with their planner (slower than an actor). Headless pixel
+runs: the report sets ``MUJOCO_GL=egl`` where it is unset, which serves DeepMind Control;
+MuJoCo's own renderer (MyoSuite pixels) reads the variable when the package is imported, before
+the report can set it, so run those as ``MUJOCO_GL=egl python -m torchrl_dmwm.evaluation.report
+...``.
 """
 
 from __future__ import annotations
@@ -147,10 +152,11 @@ def _other_differences(runs: Sequence[dict]) -> list[str]:
 
 # ---------------------------------------------------------------------------- statistics
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and std of the values that are not ``None``; NaN std for fewer than two."""
     array = np.asarray([v for v in values if v is not None], dtype=float)
     if array.size == 0:
         return math.nan, math.nan
-    return float(array.mean()), float(array.std())
+    return float(array.mean()), float(array.std()) if array.size > 1 else math.nan
 
 
 def _fmt(mean: float, std: float | None = None, digits: int = 3) -> str:
@@ -182,8 +188,13 @@ def _return_curve(runs: Sequence[dict], xkey: str) -> dict | None:
         stds.append(np.where(inside, np.interp(grid, x, s), np.nan))
     curves = np.stack(curves)
     mean = np.nanmean(curves, 0)
-    # one seed: the spread of its own eval episodes; several: the spread over seeds
-    std = np.nanstd(curves, 0) if len(curves) > 1 else stds[0]
+    # one seed: the spread of its own eval episodes; several: the spread over the seeds that
+    # reach the point (none where only one does)
+    if len(curves) == 1:
+        std = stds[0]
+    else:
+        std, several = np.full(grid.shape, np.nan), (~np.isnan(curves)).sum(0) >= 2
+        std[several] = np.nanstd(curves[:, several], 0)
     return {"x": grid, "mean": mean, "std": std, "seeds": len(curves)}
 
 
@@ -333,7 +344,7 @@ def build_report(
                 _fmt(s.get("best_return"), digits=1),
                 s.get("env_steps", "–"),
                 s.get("episodes", "–"),
-                _fmt(held_out["mean"], held_out["std"], 1) if held_out else "–",
+                _fmt(*_mean_std(held_out["per_episode"]), 1) if held_out else "–",
             ]
         )
     header = ["dir", "algo", "env", "obs", "seed", "H", "α", "final return", "best return"]
@@ -614,7 +625,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--force", action="store_true", help="recompute cached evaluations")
     args = parser.parse_args(argv)
-    # MuJoCo reads MUJOCO_GL at import: headless rendering for pixel envs.
+    # dm_control reads MUJOCO_GL when make_env first imports it: headless DMC pixels. (MuJoCo's
+    # own renderer, MyoSuite's, read it at the package import: too late here, see above.)
     os.environ.setdefault("MUJOCO_GL", "egl")
     written = build_report(
         args.runs,

@@ -54,6 +54,7 @@ __all__ = [
     "load_evaluation",
     "load_run",
     "checkpoint_env",
+    "checkpoint_planner",
     "play_checkpoint",
     "run_fields",
 ]
@@ -63,7 +64,7 @@ EVALUATION_FILE = "evaluation.json"
 HEATMAP_FILE = "evaluation_heatmap.npy"
 #: The evaluation env is seeded with ``config seed + HELD_OUT_SEED_OFFSET`` unless told otherwise.
 HELD_OUT_SEED_OFFSET = 10_000
-EVALUATION_VERSION = 3
+EVALUATION_VERSION = 4  # 4: dmwm_gd runs act with their planner
 
 
 # ---------------------------------------------------------------------------- discovery, loading
@@ -227,6 +228,48 @@ def play_checkpoint(
         env.close()
 
 
+# the training script's ``planner.*`` entries -> GradMPCPlanner's keyword arguments
+_PLANNER_ARGS = {
+    "horizon": "planning_horizon",
+    "candidates": "num_candidates",
+    "iterations": "optim_steps",
+    "init_std": "init_std",
+    "optimizer": "optimizer",
+    "keep_best": "keep_best",
+}
+
+
+def checkpoint_planner(
+    checkpoint: dict,
+) -> Callable[[DMWMAgent, EnvBase], torch.nn.Module] | None:
+    """How a ``algo=dmwm_gd`` run acts (Algorithm 2); ``None`` for a run that acts by its actor.
+
+    Returns ``acting(agent, env)`` for :func:`play_checkpoint`: a
+    :class:`~torchrl_dmwm.GradMPCPlanner` over the agent's world model with the run's
+    ``planner`` settings (its return bootstrapped with the value where ``value_bootstrap``) and
+    its discount ``actor_critic.gamma``, as the training script's evaluation acts. Entries that
+    a checkpoint of an earlier version lacks take the planner's defaults.
+    """
+    config = checkpoint.get("config", {})
+    if config.get("algo") != "dmwm_gd":
+        return None
+    from torchrl_dmwm.envs import DMWMImaginationEnv
+    from torchrl_dmwm.planners import GradMPCPlanner
+
+    planner = config.get("planner", {})
+    options = {arg: planner[key] for key, arg in _PLANNER_ARGS.items() if key in planner}
+    gamma = config.get("actor_critic", {}).get("gamma")
+    if gamma is not None:
+        options["gamma"] = gamma
+
+    def acting(agent: DMWMAgent, env: EnvBase) -> GradMPCPlanner:
+        value = agent.value if planner.get("value_bootstrap", True) else None
+        imagination = DMWMImaginationEnv.from_world_model(agent.world_model, env)
+        return GradMPCPlanner(imagination, value=value, **options)
+
+    return acting
+
+
 def evaluate_run(
     run_dir: str | Path,
     *,
@@ -246,9 +289,12 @@ def evaluate_run(
     deterministic episodes and computes :func:`consistency_per_episode`,
     :func:`open_loop_error` (its horizon clipped to the episode length minus ``context``),
     :func:`regulariser_satisfaction`, :func:`global_chain_diagnostic` on the posterior
-    features, and :func:`logic_heatmap`. Results go to ``RUN_DIR/evaluation.json`` and
-    ``RUN_DIR/evaluation_heatmap.npy``; a later call with the same arguments and an unchanged
-    checkpoint reads them back instead of recomputing (``force=True`` recomputes).
+    features, and :func:`logic_heatmap`. A ``algo=dmwm_gd`` run acts with its planner
+    (:func:`checkpoint_planner`). Torch is seeded with ``seed`` for the evaluation's draws (the
+    planner's candidates among them); the caller's global generator is left as it was. Results
+    go to ``RUN_DIR/evaluation.json`` and ``RUN_DIR/evaluation_heatmap.npy``; a later call
+    with the same arguments and an unchanged checkpoint reads them back instead of recomputing
+    (``force=True`` recomputes).
 
     Args:
         run_dir: the run directory.
@@ -298,58 +344,63 @@ def evaluate_run(
 
     start_time = time.perf_counter()
     checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
-    agent, episodes = play_checkpoint(checkpoint, n_episodes, seed)
-    env_info = dict(checkpoint["env"])
+    planner = checkpoint_planner(checkpoint)
+    # every draw (a planner's candidates, the metrics) from the seed; the caller's RNG is kept
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        agent, episodes = play_checkpoint(checkpoint, n_episodes, seed, acting=planner)
+        env_info = dict(checkpoint["env"])
 
-    returns = episode_returns(episodes)
-    lengths = episodes.get("mask").sum(-1)
-    consistency = consistency_per_episode(
-        agent, episodes, params["horizons"], starts_per_episode=starts_per_episode, seed=seed
-    )
-    result: dict = {
-        "version": EVALUATION_VERSION,
-        "params": params,
-        "checkpoint": stamp,
-        **fields,
-        "env_info": env_info,
-        "returns": {
-            "mean": float(returns.mean()),
-            "std": float(returns.std(unbiased=False)),
-            "per_episode": returns.tolist(),
-        },
-        "episode_length": {"min": int(lengths.min()), "max": int(lengths.max())},
-        "consistency_by_horizon": {
-            str(h): {
-                "mean": float(v.mean()),
-                "std": float(v.std(unbiased=False)),
-                "per_episode": v.tolist(),
-            }
-            for h, v in consistency.items()
-        },
-    }
-    horizon = min(int(open_loop_horizon), int(lengths.max()) - int(context))
-    if horizon >= 1:
-        error = open_loop_error(agent.world_model, episodes, context=context, horizon=horizon)
-        result["open_loop"] = {
-            k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in error.items()
-        }
-    else:
-        result["open_loop"] = None
-    features, actions = posterior_transitions(agent.world_model, episodes)
-    result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
-    result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
-    window = min(agent.linn.depth + 2, features.shape[1])
-    if features.shape[0] * (features.shape[1] - window + 1) >= 2:
-        result["logic_discrimination"] = logic_discrimination(
-            agent.linn, features, actions, window=window, seed=seed
+        returns = episode_returns(episodes)
+        lengths = episodes.get("mask").sum(-1)
+        consistency = consistency_per_episode(
+            agent, episodes, params["horizons"], starts_per_episode=starts_per_episode, seed=seed
         )
-    heatmap = None
-    (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
-    if agent.linn.depth >= 1:
-        heatmap = logic_heatmap(agent, episodes, seed=seed).numpy()
-        np.save(run_dir / HEATMAP_FILE, heatmap)
-        result["heatmap_file"] = HEATMAP_FILE
-        result["heatmap_source"] = "imagination"
+        result: dict = {
+            "version": EVALUATION_VERSION,
+            "params": params,
+            "checkpoint": stamp,
+            **fields,
+            "acting": "actor" if planner is None else "planner",
+            "env_info": env_info,
+            "returns": {
+                "mean": float(returns.mean()),
+                "std": float(returns.std(unbiased=False)),
+                "per_episode": returns.tolist(),
+            },
+            "episode_length": {"min": int(lengths.min()), "max": int(lengths.max())},
+            "consistency_by_horizon": {
+                str(h): {
+                    "mean": float(v.mean()),
+                    "std": float(v.std(unbiased=False)),
+                    "per_episode": v.tolist(),
+                }
+                for h, v in consistency.items()
+            },
+        }
+        horizon = min(int(open_loop_horizon), int(lengths.max()) - int(context))
+        if horizon >= 1:
+            error = open_loop_error(agent.world_model, episodes, context=context, horizon=horizon)
+            result["open_loop"] = {
+                k: (v.tolist() if isinstance(v, torch.Tensor) else v) for k, v in error.items()
+            }
+        else:
+            result["open_loop"] = None
+        features, actions = posterior_transitions(agent.world_model, episodes)
+        result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
+        result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
+        window = min(agent.linn.depth + 2, features.shape[1])
+        if features.shape[0] * (features.shape[1] - window + 1) >= 2:
+            result["logic_discrimination"] = logic_discrimination(
+                agent.linn, features, actions, window=window, seed=seed
+            )
+        heatmap = None
+        (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
+        if agent.linn.depth >= 1:
+            heatmap = logic_heatmap(agent, episodes, seed=seed).numpy()
+            np.save(run_dir / HEATMAP_FILE, heatmap)
+            result["heatmap_file"] = HEATMAP_FILE
+            result["heatmap_source"] = "imagination"
     result["wall_time_s"] = time.perf_counter() - start_time
     _write_json(run_dir / EVALUATION_FILE, result)
     return {**result, "heatmap": heatmap}
