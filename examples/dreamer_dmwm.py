@@ -197,6 +197,26 @@ def build_collector(cfg, env, policy, *, seed, frames_per_episode, total_frames,
     )
 
 
+def build_acting(cfg: DictConfig, agent: DMWMAgent, env) -> torch.nn.Module:
+    """The actor, or for ``algo=dmwm_gd`` a Grad-MPC planner in the world model (Algorithm 2).
+
+    It picks the action from the posterior ``"state"`` / ``"belief"`` inside ``make_policy``.
+    """
+    if cfg.algo != "dmwm_gd":
+        return agent.actor
+    return GradMPCPlanner(
+        DMWMImaginationEnv.from_world_model(agent.world_model, env),
+        planning_horizon=cfg.planner.horizon,
+        num_candidates=cfg.planner.candidates,
+        optim_steps=cfg.planner.iterations,
+        init_std=cfg.planner.init_std,
+        gamma=cfg.actor_critic.gamma,
+        value=agent.value if cfg.planner.value_bootstrap else None,
+        optimizer=cfg.planner.optimizer,
+        keep_best=cfg.planner.keep_best,
+    )
+
+
 def build_logger(cfg: DictConfig, run_dir: Path, saved_state: dict | None = None):
     """TorchRL logger in ``run_dir/logs`` (``None`` for ``logger=none``).
 
@@ -416,6 +436,16 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             f"seed_episodes={cfg.seed_episodes}, pretrain_updates={cfg.pretrain_updates}: "
             f"must be >= 0."
         )
+    if (
+        cfg.algo == "dmwm_gd"
+        and cfg.planner.value_bootstrap
+        and cfg.actor_critic.logic_reward_shaping
+    ):
+        raise ValueError(
+            "algo=dmwm_gd with planner.value_bootstrap=true and actor_critic.logic_reward_shaping"
+            f"={cfg.actor_critic.logic_reward_shaping}: the value would hold the shaping bonus "
+            "that the planner's imagined rewards lack; set one of them off."
+        )
     if cfg.bf16 and not cpu_has_native_bf16():
         warnings.warn(
             f"bf16=true, but this CPU has no bf16 instructions (AMX / AVX512-BF16): the "
@@ -431,27 +461,21 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     train_env = build_env(cfg, env_seed)
     eval_env = build_env(cfg, env_seed + 1_000)  # the report evaluates on seed + 10_000
     agent = build_agent(cfg, train_env)
-    acting = agent.actor
-    if cfg.algo == "dmwm_gd":  # Algorithm 2: plan in the world model instead of sampling the actor
-        acting = GradMPCPlanner(
-            DMWMImaginationEnv.from_world_model(agent.world_model, train_env),
-            planning_horizon=cfg.planner.horizon,
-            num_candidates=cfg.planner.candidates,
-            optim_steps=cfg.planner.iterations,
-            init_std=cfg.planner.init_std,
-            gamma=cfg.actor_critic.gamma,
-            value=agent.value if cfg.planner.value_bootstrap else None,
-            optimizer=cfg.planner.optimizer,
-            keep_best=cfg.planner.keep_best,
-        )
     policy = make_policy(
         agent.world_model,
-        acting,
+        build_acting(cfg, agent, train_env),
         train_env.action_spec,
         exploration_noise=cfg.exploration_noise,
     )
+    # evaluation acts with its own planner: its warm-start plan never carries into collection
+    eval_policy = make_policy(
+        agent.world_model,
+        build_acting(cfg, agent, eval_env),
+        eval_env.action_spec,
+        exploration_noise=0.0,
+    )
     train_env.append_transform(policy.make_tensordict_primer())
-    eval_env.append_transform(policy.make_tensordict_primer())
+    eval_env.append_transform(eval_policy.make_tensordict_primer())
     action_repeat = cfg.action_repeat or default_action_repeat(cfg.env)
     frames_per_episode = episode_length(train_env, action_repeat)
     if cfg.batch_length > frames_per_episode:
@@ -598,7 +622,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         return metrics
 
     def record_eval() -> None:
-        result, episodes = evaluate(cfg, agent, policy, eval_env, frames_per_episode)
+        result, episodes = evaluate(cfg, agent, eval_policy, eval_env, frames_per_episode)
         result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
         eval_history.append(result)
         log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})

@@ -236,6 +236,14 @@ def test_dmwm_gd_smoke_run(tmp_path):
         assert values and all(v > 0 for v in values), name
 
 
+def test_dmwm_gd_refuses_a_value_trained_on_shaped_rewards(tmp_path):
+    run_dir = tmp_path / "run"
+    shaping = "actor_critic.logic_reward_shaping=0.1"
+    stderr = run_failing(["algo=dmwm_gd", f"hydra.run.dir={run_dir}", *TINY, shaping], tmp_path)
+    assert "the value would hold the shaping bonus that the planner's imagined" in stderr
+    assert not (run_dir / "replay").exists()
+
+
 def test_multi_async_collector_smoke_run(tmp_path):
     run_dir = tmp_path / "run"
     workers = ["collector=multi_async", "num_workers=2"]

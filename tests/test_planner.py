@@ -204,3 +204,35 @@ def test_a_planner_within_other_bounds_than_the_env_is_refused():
         make_policy(wm, planner, pendulum, exploration_noise=0.0)
     bounded = GradMPCPlanner(DMWMImaginationEnv(wm, action_spec=pendulum), num_candidates=4)
     make_policy(wm, bounded, pendulum, exploration_noise=0.0)  # the same bounds: accepted
+
+
+def test_an_episode_start_plans_from_z_zero_as_the_policy_steps():
+    # with is_init the first imagined transition is f(0, h, a), whatever the posterior state
+    planner, _ = make_planner(warm_start=False)
+    td = starts(2)
+    td["is_init"] = torch.tensor([[True], [False]])
+    zeroed = td.clone()
+    zeroed["state"] = torch.zeros(2, 4)
+    plans = []
+    for batch in (td, zeroed):
+        torch.manual_seed(6)
+        planner(batch.clone())
+        plans.append(planner._plan)
+    torch.testing.assert_close(plans[0][0], plans[1][0])  # the episode start: the same plan
+    assert not torch.allclose(plans[0][1], plans[1][1])  # mid-episode: the state counts
+
+
+def test_candidates_centre_on_bounds_that_are_not_centred_on_zero():
+    from torchrl.data import Bounded
+
+    spec = Bounded(0.5, 1.0, shape=(1,))
+    env = DMWMImaginationEnv(DMWMWorldModel((5,), 1, **SIZES), action_spec=spec)
+    planner = GradMPCPlanner(env, planning_horizon=3, num_candidates=2000, optim_steps=0)
+    torch.manual_seed(7)
+    planner(starts(1))
+    # init_std 0.3 of the half width 0.25 around 0.75: within the bounds, not piled on 0.5
+    draws = planner._plan
+    assert draws.min() >= 0.5 and draws.max() <= 1.0
+    planner.init_std, planner.num_candidates = 0.0, 1
+    planner.reset_plan()
+    torch.testing.assert_close(planner(starts(1))["action"], torch.full((1, 1), 0.75))

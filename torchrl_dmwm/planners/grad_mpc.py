@@ -38,7 +38,9 @@ class GradMPCPlanner(MPCPlannerBase):
     :func:`~torchrl_dmwm.modules.make_policy`, which filters the observation first) and writes
     ``"action"``. The imagined rollout runs on plain tensors through the env's prior and reward
     head (prior means: the return is a smooth function of the actions); an optional value
-    network bootstraps the return at the horizon.
+    network bootstraps the return at the horizon. At an episode's first step (``"is_init"``
+    set) the imagined transition takes ``z = 0`` with the given belief, as the acting policy's
+    next belief and the world model's training rollout do.
 
     Args:
         env: the imagination env of the world model to plan in.
@@ -48,7 +50,8 @@ class GradMPCPlanner(MPCPlannerBase):
         num_candidates: ``J`` (Table 3: 1000).
         optim_steps: ``I`` gradient iterations (Table 3: 40).
         step_sizes: step sizes of ``I`` equal stages of the iterations (Table 3).
-        init_std: std of the candidates around the warm-start mean.
+        init_std: std of the candidates around the warm-start mean (the centre of the action
+            bounds without a plan), in units of the bounds' half width.
         gamma: discount of the imagined return.
         value: optional value ``v(state, belief) -> [..., 1]`` added as ``gamma^H v(s_H)``: the
             ``ValueOperator`` of :func:`~torchrl_dmwm.modules.make_value` or its MLP (any
@@ -174,18 +177,25 @@ class GradMPCPlanner(MPCPlannerBase):
         batch = tensordict.batch_size
         spec = self.env.action_spec_unbatched  # [A] bounds, whatever the env's batch size
         low, high = spec.space.low, spec.space.high
+        finite = low.isfinite() & high.isfinite()
+        centre = torch.where(finite, (low + high) / 2, 0.0)
+        half_width = torch.where(finite, (high - low) / 2, 1.0)
         shape = (*batch, self.num_candidates, self.planning_horizon, *spec.shape[-1:])
-        mean = torch.zeros(*batch, 1, *shape[-2:], device=low.device)
+        is_init = tensordict.get("is_init", None)
+        mean = centre.expand(*batch, 1, *shape[-2:])
         if self.warm_start and self._plan is not None and self._plan.shape[:-2] == batch:
             shifted = torch.cat(
-                [self._plan[..., 1:, :], torch.zeros_like(self._plan[..., :1, :])], -2
+                [self._plan[..., 1:, :], centre.expand_as(self._plan[..., :1, :])], -2
             )
-            is_init = tensordict.get("is_init", None)
-            if is_init is not None:
-                shifted = shifted * (~is_init.bool()).reshape(*batch, 1, 1).to(shifted.dtype)
+            if is_init is not None:  # a new episode: no plan to carry on
+                shifted = torch.where(is_init.bool().reshape(*batch, 1, 1), centre, shifted)
             mean = shifted.unsqueeze(-3)
-        candidates = (mean + self.init_std * torch.randn(shape, device=low.device)).clamp(low, high)
-        state = tensordict.get("state").unsqueeze(-2).expand(*shape[:-2], -1)
+        noise = torch.randn(shape, device=low.device)
+        candidates = (mean + self.init_std * half_width * noise).clamp(low, high)
+        state = tensordict.get("state")
+        if is_init is not None:  # an episode's first transition takes z = 0 (see above)
+            state = state * (~is_init.bool()).to(state.dtype)
+        state = state.unsqueeze(-2).expand(*shape[:-2], -1)
         belief = tensordict.get("belief").unsqueeze(-2).expand(*shape[:-2], -1)
         inference = torch.is_inference_mode_enabled()
         with torch.inference_mode(False), torch.enable_grad():
