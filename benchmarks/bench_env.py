@@ -2,11 +2,15 @@
 
 Usage: ``python benchmarks/bench_env.py --steps 100``
 
-Both paths run cartpole-swingup at action repeat 8 in the same process. The baseline renders
-every inner step at dm_control's default 240x320 (``FrameSkipTransform``) and resizes the last
-frame to 64x64 with ``torch.nn.functional.interpolate``; ``make_env`` steps the physics 8 times
-and renders once at 64x64. ``make_env`` also runs its standard transforms (StepCounter,
-RewardSum, InitTracker, DoubleToFloat), which the baseline does not.
+All paths run cartpole-swingup at action repeat 8 in the same process. The pixel baselines
+render at every inner step (``FrameSkipTransform`` steps the pixel env 8 times): once at
+dm_control's default 240x320 with the last frame resized to 64x64 by
+``torch.nn.functional.interpolate`` (as TorchRL's sota Dreamer config does, with ``Resize``),
+once rendered at 64x64 directly (``DMControlWrapper(..., render_kwargs=...)``: the best a
+TorchRL user can do with ``FrameSkipTransform``). ``make_env`` steps the physics 8 times and
+renders once at 64x64, so the two ratios separate the render size from the number of renders.
+``make_env`` also runs its standard transforms (StepCounter, RewardSum, InitTracker,
+DoubleToFloat), which the baselines do not. The last column is each path's time over ``make_env``'s.
 """
 
 import os
@@ -19,10 +23,12 @@ import time  # noqa: E402
 
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
+from dm_control import suite  # noqa: E402
 from torchrl.data import Unbounded  # noqa: E402
 from torchrl.envs import (  # noqa: E402
     CatTensors,
     DMControlEnv,
+    DMControlWrapper,
     DoubleToFloat,
     FrameSkipTransform,
     Transform,
@@ -42,6 +48,8 @@ class InterpolateResize(Transform):
         self.size = size
 
     def _apply_transform(self, pixels: torch.Tensor) -> torch.Tensor:
+        if pixels.shape[:2] == (self.size, self.size):  # rendered at the size: layout only
+            return pixels.permute(2, 0, 1).contiguous()
         x = pixels.permute(2, 0, 1).unsqueeze(0).float()
         x = F.interpolate(x, size=(self.size, self.size), mode="bilinear", antialias=True)
         return x.squeeze(0).round().clamp(0, 255).to(torch.uint8)
@@ -57,9 +65,18 @@ class InterpolateResize(Transform):
         return observation_spec
 
 
-def baseline(from_pixels: bool):
+def baseline(from_pixels: bool, render_size: int | None = None):
+    """TorchRL's env with frame skip; pixels rendered at ``render_size`` (default 240x320)."""
     if from_pixels:
-        env = DMControlEnv("cartpole", "swingup", from_pixels=True, pixels_only=True)
+        if render_size is None:
+            env = DMControlEnv("cartpole", "swingup", from_pixels=True, pixels_only=True)
+        else:  # DMControlEnv passes render_kwargs on to the task: the wrapper takes them
+            env = DMControlWrapper(
+                suite.load("cartpole", "swingup"),
+                from_pixels=True,
+                pixels_only=True,
+                render_kwargs={"height": render_size, "width": render_size},
+            )
         return TransformedEnv(env, FrameSkipTransform(ACTION_REPEAT)).append_transform(
             InterpolateResize(64)
         )
@@ -121,16 +138,18 @@ def main():
     header = f"{'path':<44} {'obs':<20} {'ms/step':>8} {'steps/s':>9} {'ratio':>7}"
     print(header)
     print("-" * len(header))
-    labels = ("TorchRL DMControlEnv + FrameSkipTransform(8)", "torchrl_dmwm make_env")
     for from_pixels in (True, False):
-        envs = [baseline(from_pixels), ours(from_pixels)]
+        paths = {"TorchRL DMControlEnv + FrameSkipTransform(8)": baseline(from_pixels)}
+        if from_pixels:
+            paths["  the same, rendered at 64x64"] = baseline(True, render_size=64)
+        paths["torchrl_dmwm make_env"] = ours(from_pixels)
         key = "pixels" if from_pixels else "observation"
         steps = args.steps if from_pixels else state_steps
-        secs = time_pair(envs, steps, args.repeats)
-        for label, env, sec in zip(labels, envs, secs, strict=True):
+        secs = time_pair(list(paths.values()), steps, args.repeats)
+        for (label, env), sec in zip(paths.items(), secs, strict=True):
             shape = list(env.observation_spec[key].shape)
             obs = f"pixels {shape}" if from_pixels else f"state {shape}"
-            print(f"{label:<44} {obs:<20} {sec * 1e3:8.2f} {1 / sec:9.1f} {secs[0] / sec:6.1f}x")
+            print(f"{label:<44} {obs:<20} {sec * 1e3:8.2f} {1 / sec:9.1f} {sec / secs[-1]:6.1f}x")
             env.close()
 
 

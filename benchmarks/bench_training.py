@@ -17,10 +17,14 @@ machine: unlike the update benchmarks, the loops are not interleaved):
   (``benchmarks/torchrl_reference.py``).
 
 The script runs ``algo=dreamer`` (same work as TorchRL's loop plus LINN trained on the side) and
-``algo=dmwm_ac`` (plus both S2 → S1 feedback terms at the paper's weight 1, as when the README's
-numbers were measured; the cpu preset now has 0.1 / 0); fp32 unless ``--bf16``.
+``algo=dmwm_ac`` (plus both S2 → S1 feedback terms at the paper's weight 1; the cpu preset has
+0.1 / 0); fp32 unless ``--bf16`` (ours only: TorchRL's loop stays fp32). Both sides follow the
+random seed episode with ``C`` updates that are not timed (first calls), then time ``N``
+iterations. Each iteration is split into its updates (seconds per update) and the rest
+(collection and bookkeeping), so the table also gives the ratio at the presets' ``C`` (cpu 30,
+paper 100) as derived from the measured parts, without running hundreds of updates.
 
-    python benchmarks/bench_training.py --iterations 3 --collect-interval 5
+    python benchmarks/bench_training.py --iterations 2 --collect-interval 5 --threads 1 --render-64
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
+from dm_control import suite  # noqa: E402
 from torchrl.collectors import Collector  # noqa: E402
 from torchrl.data import (  # noqa: E402
     LazyMemmapStorage,
@@ -52,6 +57,7 @@ from torchrl.envs import (  # noqa: E402
     CatTensors,
     Compose,
     DMControlEnv,
+    DMControlWrapper,
     DoubleToFloat,
     FrameSkipTransform,
     InitTracker,
@@ -60,7 +66,7 @@ from torchrl.envs import (  # noqa: E402
     ToTensorImage,
     TransformedEnv,
 )
-from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
+from torchrl.envs.utils import ExplorationType  # noqa: E402
 
 from benchmarks.torchrl_reference import make_dreamer_v1  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description  # noqa: E402
@@ -92,12 +98,25 @@ class ResizeFloat(ObservationTransform):
         return observation_spec
 
 
-def torchrl_env(reference, *, state: bool, seed: int = 0) -> TransformedEnv:
-    """cartpole-swingup the TorchRL sota way: frame skip, then ToTensorImage + resize (pixels)."""
-    base = DMControlEnv("cartpole", "swingup", from_pixels=not state, pixels_only=True)
+def torchrl_env(reference, *, state: bool, render_64: bool, seed: int = 0) -> TransformedEnv:
+    """cartpole-swingup the TorchRL sota way: frame skip, then ToTensorImage + resize (pixels).
+
+    With ``render_64`` dm_control renders at 64x64 (``DMControlWrapper``'s ``render_kwargs``;
+    ``DMControlEnv`` would pass them to the task) instead of its default 240x320.
+    """
+    if render_64 and not state:
+        size = {"height": 64, "width": 64}
+        base = DMControlWrapper(
+            suite.load("cartpole", "swingup"),
+            from_pixels=True,
+            pixels_only=True,
+            render_kwargs=size,
+        )
+    else:
+        base = DMControlEnv("cartpole", "swingup", from_pixels=not state, pixels_only=True)
     transforms = [FrameSkipTransform(ACTION_REPEAT)]
     if not state:
-        transforms += [ToTensorImage(), ResizeFloat(64)]
+        transforms += [ToTensorImage()] + ([] if render_64 else [ResizeFloat(64)])
     env = TransformedEnv(base, Compose(*transforms, InitTracker(), RewardSum(), reference.primer()))
     if state:
         env.append_transform(DoubleToFloat())
@@ -106,10 +125,14 @@ def torchrl_env(reference, *, state: bool, seed: int = 0) -> TransformedEnv:
     return env
 
 
-def torchrl_loop(args: argparse.Namespace, scratch: Path) -> list[float]:
-    """Seconds of each iteration (collection + updates) of the TorchRL-only loop."""
+def torchrl_loop(args: argparse.Namespace, scratch: Path) -> dict[str, list[float]]:
+    """Seconds of each iteration of the TorchRL-only loop: whole, collection, per update.
+
+    As the script does, the random seed episode is followed by ``C`` updates; that first
+    iteration (first calls, random actions) is not timed, on either side.
+    """
     reference = make_dreamer_v1(pixels=not args.state, horizon=args.horizon)
-    env = torchrl_env(reference, state=args.state)
+    env = torchrl_env(reference, state=args.state, render_64=args.render_64)
     collector = Collector(
         env,
         reference.acting_policy(),
@@ -125,24 +148,31 @@ def torchrl_loop(args: argparse.Namespace, scratch: Path) -> list[float]:
         ),
         batch_size=args.batch_size * args.batch_length,
     )
-    times = []
+    times = {"iteration": [], "collection": [], "update": []}
     start = time.perf_counter()
     for index, data in enumerate(collector):
         buffer.extend(data)
+        update_start = time.perf_counter()
+        for _ in range(args.collect_interval):  # the losses set their own exploration types
+            batch = buffer.sample().reshape(args.batch_size, args.batch_length)
+            reference.full_update(batch)
+        collector.update_policy_weights_()
+        end = time.perf_counter()
         if index > 0:  # the first episode is the random seed episode
-            with set_exploration_type(ExplorationType.RANDOM):
-                for _ in range(args.collect_interval):
-                    batch = buffer.sample().reshape(args.batch_size, args.batch_length)
-                    reference.full_update(batch)
-            collector.update_policy_weights_()
-            times.append(time.perf_counter() - start)
+            times["iteration"].append(end - start)
+            times["collection"].append(update_start - start)
+            times["update"].append((end - update_start) / args.collect_interval)
         start = time.perf_counter()
     collector.shutdown()
     return times
 
 
-def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> list[float]:
-    """Seconds of each iteration of ``examples/dreamer_dmwm.py``, read from its csv log."""
+def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> dict[str, list[float]]:
+    """Seconds of each iteration of ``examples/dreamer_dmwm.py``, read from its csv logs.
+
+    Whole (``iteration_time_s``), per update (``update_time_s``) and the rest, collection and
+    bookkeeping; the first iteration (the random seed episode and its updates) is left out.
+    """
     overrides = [
         f"algo={algo}",
         f"obs={'state' if args.state else 'pixels'}",
@@ -172,9 +202,16 @@ def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> list[floa
         capture_output=True,
         text=True,
     )
-    path = run_dir / "logs" / "scalars" / "train" / "iteration_time_s.csv"
-    with path.open() as f:
-        return [float(row[1]) for row in csv.reader(f)]
+    logs = run_dir / "logs" / "scalars" / "train"
+    columns = {}
+    for name in ("iteration", "update"):
+        with (logs / f"{name}_time_s.csv").open() as f:
+            columns[name] = [float(row[1]) for row in csv.reader(f)][1:]
+    collection = [
+        whole - args.collect_interval * update
+        for whole, update in zip(columns["iteration"], columns["update"], strict=True)
+    ]
+    return {**columns, "collection": collection}
 
 
 def main() -> None:
@@ -187,6 +224,9 @@ def main() -> None:
     parser.add_argument("--depth", type=int, default=10, help="LINN depth α")
     parser.add_argument("--state", action="store_true", help="state observations, not pixels")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast in our script")
+    parser.add_argument(
+        "--render-64", action="store_true", help="TorchRL's env renders at 64x64, not 240x320"
+    )
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -198,19 +238,35 @@ def main() -> None:
             "dreamer_dmwm.py algo=dmwm_ac": script_loop(args, "dmwm_ac", scratch / "dmwm_ac"),
         }
     obs = "state" if args.state else "pixels"
+    render = "" if args.state else f", TorchRL renders at {'64' if args.render_64 else '240'}p"
     print(
         f"cartpole-swingup {obs}, B {args.batch_size} L {args.batch_length} H {args.horizon} "
         f"α {args.depth}, C {args.collect_interval} updates per 1000-step episode, "
-        f"{args.threads} threads{', ours bf16' if args.bf16 else ''}; median of "
-        f"{args.iterations} iterations"
+        f"{args.threads} threads{', ours bf16' if args.bf16 else ''}"
+        f"{render}; medians of "
+        f"{args.iterations} iterations after the seed episode's"
     )
     print(cpu_description())
-    print("| loop | s / iteration | env steps / s | vs TorchRL |")
-    print("|---|---|---|---|")
-    base = statistics.median(times["TorchRL Dreamer-v1 loop"])
-    for name, seconds in times.items():
-        median = statistics.median(seconds)
-        print(f"| {name} | {median:.1f} | {1000 / median:.1f} | {base / median:.2f}x |")
+    medians = {
+        name: {part: statistics.median(values) for part, values in parts.items()}
+        for name, parts in times.items()
+    }
+    base = medians["TorchRL Dreamer-v1 loop"]
+    derived = [c for c in (30, 100) if c != args.collect_interval]
+
+    def at(m: dict, c: int) -> float:
+        """Seconds of an iteration with ``c`` updates, from the measured parts."""
+        return m["collection"] + c * m["update"]
+
+    header = ["loop", "s / iteration", "env steps / s", "vs TorchRL", "collection s"]
+    header += ["s / update"] + [f"vs TorchRL at C {c} (derived)" for c in derived]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for name, m in medians.items():
+        row = [name, f"{m['iteration']:.1f}", f"{1000 / m['iteration']:.1f}"]
+        row += [f"{base['iteration'] / m['iteration']:.2f}x", f"{m['collection']:.1f}"]
+        row += [f"{m['update']:.2f}"] + [f"{at(base, c) / at(m, c):.2f}x" for c in derived]
+        print("| " + " | ".join(row) + " |")
 
 
 if __name__ == "__main__":
