@@ -238,7 +238,8 @@ def main() -> None:
             "dreamer_dmwm.py algo=dmwm_ac": script_loop(args, "dmwm_ac", scratch / "dmwm_ac"),
         }
     obs = "state" if args.state else "pixels"
-    render = "" if args.state else f", TorchRL renders at {'64' if args.render_64 else '240'}p"
+    size = "64x64" if args.render_64 else "240x320"
+    render = "" if args.state else f", TorchRL renders at {size}"
     print(
         f"cartpole-swingup {obs}, B {args.batch_size} L {args.batch_length} H {args.horizon} "
         f"α {args.depth}, C {args.collect_interval} updates per 1000-step episode, "
