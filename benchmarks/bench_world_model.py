@@ -7,12 +7,16 @@ reconstruction, reward), backward, grad clip 100 and an Adam step. TorchRL's sid
 weight at 0 (so LINN is not evaluated: the System 1 cost only) on :class:`DMWMWorldModel`, at
 the paper's sizes. bf16 runs under ``torch.autocast("cpu", torch.bfloat16)`` with channels_last
 convolutions; its loss values are compared with the fp32 ones on the same batch and noise.
+TorchRL's update is also timed under bf16 autocast (its sota Dreamer config's ``use_autocast``):
+the ``speedup`` column is against TorchRL fp32 (issue 6's baseline), the note of our bf16 row
+gives the same-precision ratio.
 
     python benchmarks/bench_world_model.py               # 16x50 and 50x64, state and pixels
     python benchmarks/bench_world_model.py --quick       # 16x50 only
     python benchmarks/bench_world_model.py --obs state --threads 1 --repeats 6
 
-The three variants are timed round by round (TorchRL, fp32, bf16, then again), medians over
+The four variants are timed round by round (TorchRL fp32 / bf16, ours fp32 / bf16, then
+again), medians over
 ``--repeats`` rounds (5x that for state, 2x for 16x50 pixels), so all see the same load.
 """
 
@@ -82,6 +86,12 @@ def our_update(pixels: bool):
     return step, loss
 
 
+def torchrl_bf16(reference, data: TensorDict) -> TensorDict:
+    """TorchRL's world-model update under bf16 autocast (its sota config's ``use_autocast``)."""
+    with torch.autocast("cpu", torch.bfloat16):
+        return reference.world_model_update(data)
+
+
 def run(args: argparse.Namespace | None = None) -> list[dict]:
     args = args or add_arguments(argparse.ArgumentParser()).parse_args([])
     torch.set_num_threads(args.threads)
@@ -98,13 +108,14 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             times = interleaved_times(
                 {
                     "torchrl": partial(reference.world_model_update, data),
+                    "torchrl_bf16": partial(torchrl_bf16, reference, data),
                     "fp32": partial(step, ours, False),
                     "bf16": partial(step, ours, True),
                 },
                 rounds,
             )
-            torchrl_s, fp32_s, bf16_s = (
-                statistics.median(times[k]) for k in ("torchrl", "fp32", "bf16")
+            torchrl_s, torchrl_bf16_s, fp32_s, bf16_s = (
+                statistics.median(times[k]) for k in ("torchrl", "torchrl_bf16", "fp32", "bf16")
             )
             # loss agreement: same parameters, batch and noise, with and without bf16
             loss.eval()
@@ -121,10 +132,12 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             )
             obs = "pixels" if pixels else "state"
             base = float(torchrl_s)
-            for name, seconds in (
-                ("TorchRL DreamerModelLoss fp32", base),
-                ("DMWM S1 fp32", float(fp32_s)),
-                ("DMWM S1 bf16", float(bf16_s)),
+            same_precision = f"{float(torchrl_bf16_s) / float(bf16_s):.2f}x TorchRL bf16"
+            for name, seconds, note in (
+                ("TorchRL DreamerModelLoss fp32", base, ""),
+                ("TorchRL DreamerModelLoss bf16", float(torchrl_bf16_s), ""),
+                ("DMWM S1 fp32", float(fp32_s), ""),
+                ("DMWM S1 bf16", float(bf16_s), f"{same_precision}, loss rel. diff {rel:.1e}"),
             ):
                 rows.append(
                     {
@@ -133,7 +146,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
                         "variant": name,
                         "seconds": seconds,
                         "speedup_vs_torchrl_fp32": base / seconds,
-                        "note": f"bf16 loss rel. diff {rel:.1e}" if "bf16" in name else "",
+                        "note": note,
                     }
                 )
     return rows
