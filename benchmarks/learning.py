@@ -83,10 +83,12 @@ def return_at(history: list[dict], env_steps: int) -> float | None:
 
 
 def _mean_std(values: list[float]) -> str:
+    """``mean ± std`` over seeds; the bare value for one seed (its spread is unknown)."""
     if not values:
         return "-"
-    std = statistics.pstdev(values) if len(values) > 1 else 0.0
-    return f"{statistics.mean(values):.1f} ± {std:.1f}"
+    if len(values) == 1:
+        return f"{values[0]:.1f}"
+    return f"{statistics.mean(values):.1f} ± {statistics.pstdev(values):.1f}"
 
 
 def table(root: Path, tasks: list[str], algos: list[str], seeds: list[int], at: int) -> str:

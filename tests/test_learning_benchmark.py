@@ -59,3 +59,9 @@ def test_wants_more():
     assert learning.wants_more(summary, ["max_updates=5000"])
     assert not learning.wants_more(summary, ["max_updates=4600", "total_env_steps=null"])
     assert learning.budget_overrides(["a=1", "total_env_steps=2"]) == ["total_env_steps=2"]
+
+
+def test_one_seed_gets_no_spread():
+    assert learning._mean_std([723.46]) == "723.5"
+    assert learning._mean_std([846.0, 723.5]) == "784.8 ± 61.3"
+    assert learning._mean_std([]) == "-"
