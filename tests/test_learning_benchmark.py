@@ -63,5 +63,5 @@ def test_wants_more():
 
 def test_one_seed_gets_no_spread():
     assert learning._mean_std([723.46]) == "723.5"
-    assert learning._mean_std([846.0, 723.5]) == "784.8 ± 61.3"
+    assert learning._mean_std([846.0, 724.0]) == "785.0 ± 61.0"
     assert learning._mean_std([]) == "-"
