@@ -204,16 +204,8 @@ def build_acting(cfg: DictConfig, agent: DMWMAgent, env) -> torch.nn.Module:
     """
     if cfg.algo != "dmwm_gd":
         return agent.actor
-    return GradMPCPlanner(
-        DMWMImaginationEnv.from_world_model(agent.world_model, env),
-        planning_horizon=cfg.planner.horizon,
-        num_candidates=cfg.planner.candidates,
-        optim_steps=cfg.planner.iterations,
-        init_std=cfg.planner.init_std,
-        gamma=cfg.actor_critic.gamma,
-        value=agent.value if cfg.planner.value_bootstrap else None,
-        optimizer=cfg.planner.optimizer,
-        keep_best=cfg.planner.keep_best,
+    return GradMPCPlanner.from_config(
+        cfg.planner, agent.world_model, env, value=agent.value, gamma=cfg.actor_critic.gamma
     )
 
 

@@ -61,3 +61,14 @@ def test_cpu_long_preset_is_the_cpu_preset_with_collect_interval_100():
     assert long.collect_interval == 100 and cpu.collect_interval == 30
     long.collect_interval = 30
     assert long == cpu
+
+
+def test_every_planner_entry_reaches_the_planner():
+    from torchrl_dmwm import DMWMWorldModel
+    from torchrl_dmwm.planners import GradMPCPlanner
+
+    cfg = composed("algo=dmwm_gd", "planner.horizon=4", "planner.keep_best=false")
+    world_model = DMWMWorldModel((5,), 1, belief_dim=8, state_dim=4, hidden_dim=8)
+    planner = GradMPCPlanner.from_config(cfg.planner, world_model, gamma=cfg.actor_critic.gamma)
+    assert (planner.planning_horizon, planner.keep_best) == (4, False)
+    assert planner.num_candidates == cfg.planner.candidates

@@ -236,3 +236,27 @@ def test_candidates_centre_on_bounds_that_are_not_centred_on_zero():
     planner.init_std, planner.num_candidates = 0.0, 1
     planner.reset_plan()
     torch.testing.assert_close(planner(starts(1))["action"], torch.full((1, 1), 0.75))
+
+
+def test_from_config_maps_the_scripts_planner_entries():
+    from torchrl_dmwm.modules.actor_critic import make_value
+
+    wm, value = DMWMWorldModel((5,), 1, **SIZES), make_value(state_dim=4, belief_dim=16)
+    entries = {"horizon": 3, "candidates": 7, "iterations": 2, "init_std": 0.5}
+    entries |= {"optimizer": "sgd", "keep_best": False}
+    planner = GradMPCPlanner.from_config(entries, wm, value=value, gamma=0.9)
+    got = (planner.planning_horizon, planner.num_candidates, planner.optim_steps)
+    assert got + (planner.init_std, planner.optimizer, planner.keep_best) == (
+        3,
+        7,
+        2,
+        0.5,
+        "sgd",
+        False,
+    )
+    assert planner.gamma == 0.9 and planner.value is value.module
+    assert planner.env.prior is wm.prior
+    unbootstrapped = GradMPCPlanner.from_config({"value_bootstrap": False}, wm, value=value)
+    assert unbootstrapped.value is None and unbootstrapped.num_candidates == 1000  # defaults
+    with pytest.raises(ValueError, match="unknown planner entries \\['horizn'\\]"):
+        GradMPCPlanner.from_config({"horizn": 3}, wm)

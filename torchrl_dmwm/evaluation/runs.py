@@ -228,17 +228,6 @@ def play_checkpoint(
         env.close()
 
 
-# the training script's ``planner.*`` entries -> GradMPCPlanner's keyword arguments
-_PLANNER_ARGS = {
-    "horizon": "planning_horizon",
-    "candidates": "num_candidates",
-    "iterations": "optim_steps",
-    "init_std": "init_std",
-    "optimizer": "optimizer",
-    "keep_best": "keep_best",
-}
-
-
 def checkpoint_planner(
     checkpoint: dict,
 ) -> Callable[[DMWMAgent, EnvBase], torch.nn.Module] | None:
@@ -253,19 +242,14 @@ def checkpoint_planner(
     config = checkpoint.get("config", {})
     if config.get("algo") != "dmwm_gd":
         return None
-    from torchrl_dmwm.envs import DMWMImaginationEnv
     from torchrl_dmwm.planners import GradMPCPlanner
 
-    planner = config.get("planner", {})
-    options = {arg: planner[key] for key, arg in _PLANNER_ARGS.items() if key in planner}
-    gamma = config.get("actor_critic", {}).get("gamma")
-    if gamma is not None:
-        options["gamma"] = gamma
+    planner, gamma = config.get("planner", {}), config.get("actor_critic", {}).get("gamma")
 
     def acting(agent: DMWMAgent, env: EnvBase) -> GradMPCPlanner:
-        value = agent.value if planner.get("value_bootstrap", True) else None
-        imagination = DMWMImaginationEnv.from_world_model(agent.world_model, env)
-        return GradMPCPlanner(imagination, value=value, **options)
+        return GradMPCPlanner.from_config(
+            planner, agent.world_model, env, value=agent.value, gamma=gamma
+        )
 
     return acting
 

@@ -18,17 +18,29 @@ README).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_dmwm.envs.imagination import DMWMImaginationEnv
+from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 OPTIMIZERS = ("adam", "sgd")
+
+# the training script's ``planner.*`` entries (examples/dmwm_config.py) -> keyword arguments
+CONFIG_ARGS = {
+    "horizon": "planning_horizon",
+    "candidates": "num_candidates",
+    "iterations": "optim_steps",
+    "init_std": "init_std",
+    "optimizer": "optimizer",
+    "keep_best": "keep_best",
+}
 
 
 class GradMPCPlanner(MPCPlannerBase):
@@ -117,6 +129,40 @@ class GradMPCPlanner(MPCPlannerBase):
         self.optimizer = optimizer
         self.keep_best = keep_best
         self._plan: torch.Tensor | None = None
+
+    @classmethod
+    def from_config(
+        cls,
+        planner: Mapping,
+        world_model: DMWMWorldModel,
+        env: EnvBase | None = None,
+        *,
+        value: nn.Module | None = None,
+        gamma: float | None = None,
+    ) -> GradMPCPlanner:
+        """The planner of the training script's ``planner.*`` config, over ``world_model``.
+
+        Args:
+            planner: the ``planner`` entries (``horizon``, ``candidates``, ``iterations``,
+                ``init_std``, ``optimizer``, ``keep_best``, ``value_bootstrap``); those it
+                lacks (a checkpoint of an earlier version) take the planner's defaults.
+            world_model: the :class:`~torchrl_dmwm.modules.DMWMWorldModel` to plan in.
+            env: the real env, for the action spec.
+            value: the learned value, used where ``value_bootstrap`` (default true).
+            gamma: discount of the imagined return (the run's ``actor_critic.gamma``).
+        """
+        unknown = set(planner) - set(CONFIG_ARGS) - {"value_bootstrap"}
+        if unknown:
+            raise ValueError(
+                f"GradMPCPlanner.from_config: unknown planner entries {sorted(unknown)}."
+            )
+        options = {arg: planner[key] for key, arg in CONFIG_ARGS.items() if key in planner}
+        if gamma is not None:
+            options["gamma"] = gamma
+        if not planner.get("value_bootstrap", True):
+            value = None
+        imagination = DMWMImaginationEnv.from_world_model(world_model, env)
+        return cls(imagination, value=value, **options)
 
     def reset_plan(self) -> None:
         """Forget the warm-start plan (e.g. between evaluation episodes)."""
