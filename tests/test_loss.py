@@ -295,6 +295,7 @@ class TestDreamerBaselineEquivalence:
         data = wm(batch.copy())
         error = (data["next", "reco_observation"] - data["next", "observation_target"]).pow(2)
         torch.testing.assert_close(ours["loss_model_reco"], error.sum(-1).mean())
+        torch.testing.assert_close(ours["reco_error"], error.mean())  # per element
         # TorchRL's DreamerModelLoss sums over the last three dims: batch and time too (B * T)
         torch.manual_seed(3)
         theirs, _ = self._torchrl_loss(wm, 3.0, pixels=False)(batch)

@@ -1,13 +1,21 @@
 import pytest
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import RSSMRollout
 
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
-from torchrl_dmwm.modules.observation import PixelDecoder, postprocess_pixels, preprocess_pixels
+from torchrl_dmwm.modules.observation import (
+    PixelDecoder,
+    _is_subpixel_exact,
+    postprocess_pixels,
+    preprocess_pixels,
+    subpixel_conv_transpose2d,
+)
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 SIZES = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=32)
@@ -307,10 +315,13 @@ class TestActorCritic:
             make_actor(Bounded(-2.0, 2.0, (2,)), distribution="trunc_normal")
 
 
+@pytest.mark.parametrize("subpixel", [True, False])
 @pytest.mark.parametrize("channels_last", [True, False])
-def test_pixel_decoder_first_layer_as_matmul_equals_torchrl_decoder(channels_last):
+def test_pixel_decoder_rewrites_equal_torchrl_decoder(channels_last, subpixel):
     torch.manual_seed(0)
-    decoder = PixelDecoder(latent_dim=20, channels=4, channels_last=channels_last)
+    decoder = PixelDecoder(
+        latent_dim=20, channels=4, channels_last=channels_last, subpixel=subpixel
+    )
     state, belief = torch.randn(2, 3, 8), torch.randn(2, 3, 12)
     ours = decoder(state, belief)
     reference = decoder.decoder(state, belief)  # TorchRL's ObsDecoder, convolution throughout
@@ -320,3 +331,27 @@ def test_pixel_decoder_first_layer_as_matmul_equals_torchrl_decoder(channels_las
     expected = torch.autograd.grad(reference.square().sum(), list(decoder.parameters()))
     for got, want in zip(grads, expected, strict=True):
         torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize(("kernel", "stride", "bias"), [(6, 2, True), (4, 2, False), (6, 3, True)])
+def test_subpixel_conv_transpose2d_is_the_transposed_convolution(kernel, stride, bias):
+    torch.manual_seed(0)
+    images = torch.randn(3, 5, 7, 6, requires_grad=True)
+    weight = torch.randn(5, 4, kernel, kernel, requires_grad=True)
+    b = torch.randn(4, requires_grad=True) if bias else None
+    ours = subpixel_conv_transpose2d(images, weight, b, stride)
+    reference = F.conv_transpose2d(images, weight, b, stride=stride)
+    assert ours.shape == reference.shape == (3, 4, 6 * stride + kernel, 5 * stride + kernel)
+    torch.testing.assert_close(ours, reference, atol=1e-5, rtol=1e-5)
+    inputs = [t for t in (images, weight, b) if t is not None]
+    grads = torch.autograd.grad(ours.square().sum(), inputs)
+    expected = torch.autograd.grad(reference.square().sum(), inputs)
+    for got, want in zip(grads, expected, strict=True):
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
+
+
+def test_pixel_decoder_keeps_layers_the_subpixel_form_cannot_compute_exactly():
+    decoder = PixelDecoder(latent_dim=20, channels=4)
+    rewritten = [_is_subpixel_exact(layer) for layer in decoder.decoder.decoder[1:]]
+    assert rewritten == [False, False, False, True, False, True]  # ReLUs and 5x5 kept
+    assert not _is_subpixel_exact(nn.ConvTranspose2d(2, 2, 6, stride=2, padding=1))
