@@ -326,6 +326,12 @@ class TestBadInput:
         with pytest.raises(ValueError, match="episode boundary"):
             loss(bad)
 
+    def test_a_decoder_of_the_wrong_shape_raises(self):
+        loss, wm, *_ = make_loss()
+        wm.decoder.forward = lambda state, belief: torch.zeros(*state.shape[:-1], 4)
+        with pytest.raises(ValueError, match=r"reco_observation.*\(3, 6, 4\).*\(3, 6, 5\)"):
+            loss(make_batch())
+
     def test_non_finite_batch_raises(self):
         loss, wm, *_ = make_loss()
         before = [p.clone() for p in wm.parameters()]

@@ -143,7 +143,7 @@ class PixelDecoder(nn.Module):
     - with ``subpixel``, a transposed convolution whose kernel is a multiple of its stride
       (Dreamer-v1's two 6x6, stride-2 layers) runs as :func:`subpixel_conv_transpose2d`: a
       plain convolution and a pixel shuffle, no tap wasted (fp32, one thread, batch 800: the
-      decoder's forward + backward 1.84 s against 2.06 s as transposed convolutions).
+      decoder's forward + backward 1.85 s against 2.05 s as transposed convolutions, paired).
     """
 
     def __init__(

@@ -382,6 +382,12 @@ class DMWMLoss(LossModule):
         kl_rep = kl_divergence(post, prior_sg).sum(-1)
         reco = data.get(_next(keys.reco_observation))
         target = data.get(_next(keys.observation_target))
+        if reco.shape != target.shape:
+            raise ValueError(
+                f"DMWMLoss: the reconstruction {_next(keys.reco_observation)} has shape "
+                f"{tuple(reco.shape)}, its target {_next(keys.observation_target)} "
+                f"{tuple(target.shape)}; the decoder must output the observation's shape."
+            )
         obs_dims = tuple(range(data.ndim, reco.ndim))
         # one fused pass forward and backward (sub then pow takes about three times as long)
         reco_error = F.mse_loss(reco, target, reduction="none").sum(obs_dims)
