@@ -142,8 +142,9 @@ class PixelDecoder(nn.Module):
       GEMM);
     - with ``subpixel``, a transposed convolution whose kernel is a multiple of its stride
       (Dreamer-v1's two 6x6, stride-2 layers) runs as :func:`subpixel_conv_transpose2d`: a
-      plain convolution and a pixel shuffle, no tap wasted (fp32, one thread, batch 800: the
-      decoder's forward + backward 1.85 s against 2.05 s as transposed convolutions, paired).
+      plain convolution and a pixel shuffle, no tap wasted (fp32, one thread, 16x50 frames:
+      forward + backward 1.94 s against 2.11 s without, TorchRL's ``ObsDecoder`` 3.50 s;
+      ``python benchmarks/bench_decoder.py --threads 1``).
     """
 
     def __init__(
