@@ -67,8 +67,13 @@ def test_every_planner_entry_reaches_the_planner():
     from torchrl_dmwm import DMWMWorldModel
     from torchrl_dmwm.planners import GradMPCPlanner
 
-    cfg = composed("algo=dmwm_gd", "planner.horizon=4", "planner.keep_best=false")
+    overrides = ["planner.horizon=4", "planner.candidates=7", "planner.iterations=3"]
+    overrides += ["planner.init_std=0.2", "planner.optimizer=sgd", "planner.keep_best=false"]
+    cfg = composed(
+        "algo=dmwm_gd", "planner.value_bootstrap=false", "actor_critic.gamma=0.9", *overrides
+    )
     world_model = DMWMWorldModel((5,), 1, belief_dim=8, state_dim=4, hidden_dim=8)
     planner = GradMPCPlanner.from_config(cfg.planner, world_model, gamma=cfg.actor_critic.gamma)
-    assert (planner.planning_horizon, planner.keep_best) == (4, False)
-    assert planner.num_candidates == cfg.planner.candidates
+    got = (planner.planning_horizon, planner.num_candidates, planner.optim_steps, planner.init_std)
+    assert got + (planner.optimizer, planner.keep_best) == (4, 7, 3, 0.2, "sgd", False)
+    assert planner.gamma == 0.9 and planner.value is None

@@ -286,6 +286,17 @@ class TestDreamerBaselineEquivalence:
         for name in ours_grad:
             torch.testing.assert_close(ours_grad[name], theirs_grad[name], msg=name)
 
+    def test_pixel_reco_error_is_the_per_element_squared_error(self):
+        loss, wm, *_ = make_loss(pixels=True, actor=False)
+        batch = make_batch(pixels=True)
+        torch.manual_seed(3)
+        ours = loss(batch)
+        torch.manual_seed(3)
+        data = wm(batch.copy())
+        error = (data["next", "reco_pixels"] - data["next", "pixels_target"]).pow(2)
+        torch.testing.assert_close(ours["reco_error"], error.mean())
+        torch.testing.assert_close(ours["loss_model_reco"], error.sum((-3, -2, -1)).mean())
+
     def test_vector_reconstruction_sums_over_observation_dims_only(self):
         loss, wm, *_ = make_loss(actor=False)
         batch = make_batch()

@@ -6,7 +6,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import RSSMRollout
+from torchrl.modules import ObsDecoder, RSSMRollout
 
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
 from torchrl_dmwm.modules.observation import (
@@ -256,6 +256,15 @@ class TestWorldModel:
 
 
 class TestPixels:
+    @pytest.mark.parametrize("bit_depth", range(1, 9))
+    def test_preprocessing_quantises_to_the_bit_depth(self, bit_depth):
+        pixels = torch.arange(256, dtype=torch.uint8)
+        bins = 2**bit_depth
+        expected = torch.div(pixels, 256 // bins, rounding_mode="floor").float() / bins - 0.5
+        assert torch.equal(preprocess_pixels(pixels, bit_depth, noise=False), expected)
+        noise = preprocess_pixels(pixels, bit_depth) - expected
+        assert (noise >= 0).all() and (noise <= 1 / bins).all() and noise.std() > 0.2 / bins
+
     def test_bit_depth_preprocessing(self):
         pixels = torch.arange(256, dtype=torch.uint8).view(1, 1, 16, 16).expand(1, 3, 16, 16)
         clean = preprocess_pixels(pixels, bit_depth=5, noise=False)
@@ -324,11 +333,14 @@ def test_pixel_decoder_rewrites_equal_torchrl_decoder(channels_last, subpixel):
     )
     state, belief = torch.randn(2, 3, 8), torch.randn(2, 3, 12)
     ours = decoder(state, belief)
-    reference = decoder.decoder(state, belief)  # TorchRL's ObsDecoder, convolution throughout
+    # TorchRL's ObsDecoder as it ships (its own ReLUs, convolutions throughout), same parameters
+    torchrl = ObsDecoder(channels=4, latent_dim=20)
+    torchrl.load_state_dict(decoder.decoder.state_dict())
+    reference = torchrl(state, belief)
     assert ours.shape == reference.shape == (2, 3, 3, 64, 64)
     torch.testing.assert_close(ours, reference, atol=1e-5, rtol=1e-5)
     grads = torch.autograd.grad(ours.square().sum(), list(decoder.parameters()))
-    expected = torch.autograd.grad(reference.square().sum(), list(decoder.parameters()))
+    expected = torch.autograd.grad(reference.square().sum(), list(torchrl.parameters()))
     for got, want in zip(grads, expected, strict=True):
         torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
 
@@ -350,8 +362,24 @@ def test_subpixel_conv_transpose2d_is_the_transposed_convolution(kernel, stride,
         torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)
 
 
-def test_pixel_decoder_keeps_layers_the_subpixel_form_cannot_compute_exactly():
+@pytest.mark.parametrize(
+    "layer",
+    [
+        nn.ConvTranspose2d(2, 2, 6, stride=2, padding=1),
+        nn.ConvTranspose2d(2, 2, 6, stride=2, output_padding=1),
+        nn.ConvTranspose2d(2, 2, 6, stride=2, dilation=2),
+        nn.ConvTranspose2d(2, 2, 6, stride=2, groups=2),
+        nn.ConvTranspose2d(2, 2, 6, stride=(2, 1)),
+        nn.ConvTranspose2d(2, 2, (6, 4), stride=2),
+        nn.ConvTranspose2d(2, 2, 5, stride=2),
+    ],
+)
+def test_the_subpixel_form_refuses_layers_it_cannot_compute_exactly(layer):
+    assert not _is_subpixel_exact(layer)
+    assert _is_subpixel_exact(nn.ConvTranspose2d(2, 2, 6, stride=2))
+
+
+def test_pixel_decoder_rewrites_only_the_6x6_layers():
     decoder = PixelDecoder(latent_dim=20, channels=4)
     rewritten = [_is_subpixel_exact(layer) for layer in decoder.decoder.decoder[1:]]
     assert rewritten == [False, False, False, True, False, True]  # ReLUs and 5x5 kept
-    assert not _is_subpixel_exact(nn.ConvTranspose2d(2, 2, 6, stride=2, padding=1))

@@ -20,7 +20,8 @@ def preprocess_pixels(pixels: torch.Tensor, bit_depth: int = 5, noise: bool = Tr
     Args:
         pixels: ``uint8`` images (any leading shape).
         bit_depth: number of bits kept (PlaNet: 5).
-        noise: add uniform dequantisation noise in ``[0, 2**-bit_depth)``.
+        noise: add uniform dequantisation noise in ``[0, 2**-bit_depth]`` (the upper end
+            only by float rounding).
 
     Returns:
         A float32 tensor of the same shape.
@@ -80,11 +81,13 @@ def _is_subpixel_exact(layer: nn.Module) -> bool:
 
 
 def _relus_in_place(module: nn.Module) -> nn.Module:
-    """Make ``module``'s ``nn.ReLU`` s write in place (each follows a fresh convolution output).
+    """Make ``module``'s ``nn.ReLU`` s write in place.
 
-    Neither a convolution's backward nor a ReLU's (which reads its output) needs the
-    pre-activation, so the values and gradients are unchanged; it spares a feature-map-sized
-    allocation and pass per layer (about 3 % of the encoder and decoder's forward + backward).
+    Each ReLU of TorchRL's ``ObsEncoder`` / ``ObsDecoder`` reads the fresh output of a
+    convolution, a ``Linear`` or the decoder's first-layer add, none of whose backward needs
+    that output, and a ReLU's own backward reads its result: the values and gradients are
+    unchanged (tests compare them with TorchRL's modules). It spares a feature-map-sized
+    allocation per layer.
     """
     for layer in module.modules():
         if isinstance(layer, nn.ReLU):

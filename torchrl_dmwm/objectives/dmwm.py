@@ -389,7 +389,8 @@ class DMWMLoss(LossModule):
                 f"{tuple(target.shape)}; the decoder must output the observation's shape."
             )
         obs_dims = tuple(range(data.ndim, reco.ndim))
-        # one fused pass forward and backward (sub then pow takes about three times as long)
+        # one fused pass forward and backward: 47 against 130 ms for sub then pow on 16x50
+        # frames, one thread (docs/results/speed.md, fourteenth session)
         reco_error = F.mse_loss(reco, target, reduction="none").sum(obs_dims)
         reward_error = (data.get(_next(keys.predicted_reward)) - true_reward).pow(2).squeeze(-1)
         out = {

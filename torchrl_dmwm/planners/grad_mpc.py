@@ -145,7 +145,8 @@ class GradMPCPlanner(MPCPlannerBase):
         Args:
             planner: the ``planner`` entries (``horizon``, ``candidates``, ``iterations``,
                 ``init_std``, ``optimizer``, ``keep_best``, ``value_bootstrap``); those it
-                lacks (a checkpoint of an earlier version) take the planner's defaults.
+                lacks (a checkpoint of an earlier version) take the planner's defaults, and
+                any other entry (a typo, or a later version's field) raises a ValueError.
             world_model: the :class:`~torchrl_dmwm.modules.DMWMWorldModel` to plan in.
             env: the real env, for the action spec.
             value: the learned value, used where ``value_bootstrap`` (default true).
