@@ -147,6 +147,7 @@ class TrainConfig:
     collector: str = "sync"  # sync | multi_async (several env workers)
     num_workers: int = 2  # env workers for multi_async
     bf16: bool = False  # bf16 autocast for world-model and actor-critic updates
+    device: str = "auto"  # networks and updates: auto (cuda if available, else cpu) | cpu | cuda:N
     resume: str | None = None  # a run directory to continue
     max_updates: int | None = None  # stop after this many gradient steps (smoke runs)
     progress: bool = True  # tqdm progress bar

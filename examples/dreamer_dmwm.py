@@ -84,14 +84,37 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def build_env(cfg: DictConfig, seed: int):
-    """The task of ``cfg`` with the project's transforms (action repeat inside the env)."""
+def resolve_device(name: str) -> torch.device:
+    """The torch device of ``device=name``: ``auto`` is CUDA where there is a GPU, else the CPU.
+
+    Raises:
+        ValueError: ``name`` is not a device, or not one this machine has (e.g. ``cuda`` with a
+            CPU build of torch), before anything is built.
+    """
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as error:  # torch raises either for a missing device
+        raise ValueError(
+            f"device={name!r} cannot be used here ({error}); use device=auto, cpu or cuda:N."
+        ) from error
+    return device
+
+
+def build_env(cfg: DictConfig, seed: int, device: torch.device | str = "cpu"):
+    """The task of ``cfg`` with the project's transforms (action repeat inside the env).
+
+    The simulators run on the CPU; ``device`` is where the env's outputs are put.
+    """
     return make_env(
         cfg.env,
         from_pixels=cfg.obs == "pixels",
         image_size=cfg.image_size,
         action_repeat=cfg.action_repeat,
         seed=seed,
+        device=device,
         max_episode_steps=cfg.max_episode_steps,
     )
 
@@ -167,12 +190,17 @@ def next_trajectory_id(replay_buffer: TensorDictReplayBuffer) -> int:
     return int(replay_buffer.storage[: len(replay_buffer)][TRAJ_KEY].max()) + 1
 
 
-def build_collector(cfg, env, policy, *, seed, frames_per_episode, total_frames, random_frames):
+def build_collector(
+    cfg, env, policy, *, seed, frames_per_episode, total_frames, random_frames, device
+):
     """One episode per batch; random actions for the seed episodes (Algorithm 1).
 
     ``env`` is the single collector's env; ``multi_async`` workers build their own, worker ``i``
-    seeded ``seed + i``, with the policy's recurrent-state primer like ``env``.
+    seeded ``seed + i``, with the policy's recurrent-state primer like ``env``. The envs step on
+    the CPU and the policy acts on ``device`` (TorchRL's collectors move the data between them);
+    episodes are stored on the CPU, where the replay buffer is.
     """
+    devices = dict(env_device="cpu", policy_device=device, storing_device="cpu")
     if cfg.collector == "multi_async":
 
         def make_worker_env(worker: int):
@@ -187,6 +215,7 @@ def build_collector(cfg, env, policy, *, seed, frames_per_episode, total_frames,
             frames_per_batch=frames_per_episode,
             total_frames=total_frames,
             init_random_frames=random_frames,
+            **devices,
         )
     return Collector(
         env,
@@ -194,6 +223,7 @@ def build_collector(cfg, env, policy, *, seed, frames_per_episode, total_frames,
         frames_per_batch=frames_per_episode,
         total_frames=total_frames,
         init_random_frames=random_frames,
+        **devices,
     )
 
 
@@ -280,7 +310,7 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
 
 
 def save_checkpoint(
-    run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer, logger
+    run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer, logger, device
 ):
     """Refresh the replay buffer's state on disk, then write ``checkpoints/last.pt`` atomically.
 
@@ -306,6 +336,7 @@ def save_checkpoint(
         "eval_history": list(eval_history),
         "rng": {
             "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
             "numpy": np.random.get_state(),
             "random": random.getstate(),
         },
@@ -365,7 +396,7 @@ def write_summary(run_dir, cfg, counters, eval_history, wall_time):
         plt.close(fig)
 
 
-RESUME_OVERRIDES = ("resume", "total_env_steps", "max_updates", "progress")
+RESUME_OVERRIDES = ("resume", "total_env_steps", "max_updates", "progress", "device")
 
 
 def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
@@ -438,7 +469,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             f"={cfg.actor_critic.logic_reward_shaping}: the value would hold the shaping bonus "
             "that the planner's imagined rewards lack; set one of them off."
         )
-    if cfg.bf16 and not cpu_has_native_bf16():
+    device = resolve_device(cfg.device)
+    if cfg.bf16 and device.type == "cpu" and not cpu_has_native_bf16():
         warnings.warn(
             f"bf16=true, but this CPU has no bf16 instructions (AMX / AVX512-BF16): the "
             f"updates will be slower than in fp32 ({cpu_description()}).",
@@ -450,15 +482,16 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     # Environments and networks.
     # a resumed run's envs take new seeds: its episodes do not start as the first ones did
     env_seed = cfg.seed + (10_007 * state["counters"]["episodes"] if state else 0)
-    train_env = build_env(cfg, env_seed)
-    eval_env = build_env(cfg, env_seed + 1_000)  # the report evaluates on seed + 10_000
-    agent = build_agent(cfg, train_env)
+    train_env = build_env(cfg, env_seed)  # on the CPU: the collector moves its data
+    # evaluation rolls the policy in the env itself: its outputs on the networks' device
+    eval_env = build_env(cfg, env_seed + 1_000, device)  # the report evaluates on seed + 10_000
+    agent = build_agent(cfg, train_env).to(device)
     policy = make_policy(
         agent.world_model,
         build_acting(cfg, agent, train_env),
-        train_env.action_spec,
+        train_env.action_spec.to(device),
         exploration_noise=cfg.exploration_noise,
-    )
+    ).to(device)
     # evaluation acts with its own planner: its warm-start plan never carries into collection
     eval_policy = make_policy(
         agent.world_model,
@@ -535,6 +568,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         counters.update(state["counters"])
         eval_history = list(state["eval_history"])
         torch.set_rng_state(state["rng"]["torch"])
+        if device.type == "cuda" and state["rng"].get("cuda") is not None:
+            torch.cuda.set_rng_state(state["rng"]["cuda"], device)
         np.random.set_state(state["rng"]["numpy"])
         random.setstate(state["rng"]["random"])
         # checkpoints of earlier versions hold no replay metadata: theirs is on disk only
@@ -566,6 +601,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         frames_per_episode=frames_per_episode,
         total_frames=remaining_episodes * frames_per_episode,
         random_frames=random_frames,
+        device=device,
     )
     keep = REPLAY_KEYS + [("next", k) for k in NEXT_KEYS + [agent.world_model.obs_key]]
     trajectory_id_offset = next_trajectory_id(replay_buffer)
@@ -577,11 +613,12 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             model_loss.feedback_posterior_weight = cfg.feedback.posterior if on else 0.0
             model_loss.feedback_imagination_weight = cfg.feedback.imagination if on else 0.0
         batch = replay_buffer.sample().reshape(cfg.batch_size, cfg.batch_length)
-        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
+        batch = batch.to(device, non_blocking=True)
+        with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
             losses = model_loss(batch)
         grad_norms = model_optim.step(losses)
         starts = batch.get("next").select("state", "belief").reshape(-1)
-        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
+        with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
             actor_td, imagined = actor_loss(starts)
             loss_actor = actor_td["loss_actor"]
             if ac.entropy_weight > 0:
@@ -590,7 +627,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         grad_norms["actor"] = optimizer_step(
             loss_actor, actor_optim, agent.actor, cfg.grad_clip, "actor"
         )
-        with torch.autocast("cpu", torch.bfloat16, enabled=cfg.bf16):
+        with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
             value_td, _ = value_loss(imagined)
             loss_value = value_td["loss_value"]
             if ac.replay_value_weight > 0:
@@ -622,7 +659,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         if cfg.video and logger is not None:
             # the first eval episode, real (left) and imagined open-loop from 5 steps (right)
             video = imagination_video(agent.world_model, episodes[0], context=5)
-            logger.log_video("eval/real_vs_imagined", video[None], step=counters["env_steps"])
+            video = video[None].cpu()
+            logger.log_video("eval/real_vs_imagined", video, step=counters["env_steps"])
 
     def checkpoint() -> None:
         counters["wall_time_s"] = previous_wall_time + time.time() - start_time
@@ -635,6 +673,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             cfg=cfg,
             replay_buffer=replay_buffer,
             logger=logger,
+            device=device,
         )
 
     progress = None

@@ -135,8 +135,8 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     old = torch.load(ckpt_path, weights_only=False)
     del old["config"]["actor_critic"]["logic_reward_shaping"]
     torch.save(old, ckpt_path)
-    # resume: one more iteration, counters continue, replay data reattached
-    run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
+    # resume: one more iteration, counters continue, replay data reattached; the device may change
+    run([f"resume={run_dir}", "max_updates=3", "progress=false", "device=cpu"], tmp_path)
     resumed = json.loads((run_dir / "summary.json").read_text())
     steps = [int(line.split(",")[0]) for line in kl_log.read_text().splitlines()]
     assert steps == sorted(steps) and len(steps) > rows_before  # no row of the discarded step
@@ -146,6 +146,7 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     # a budget not passed again is the run's own (TINY's), not the preset's default
     resumed_config = torch.load(ckpt_path, weights_only=False)["config"]
     assert resumed_config["total_env_steps"] == 100000 and resumed_config["max_updates"] == 3
+    assert (ckpt["config"]["device"], resumed_config["device"]) == ("auto", "cpu")
     # Hydra's record of the resume is kept in the run, not in a new run dir under the cwd
     assert not (tmp_path / "runs").exists()
     assert len(list((run_dir / "resumes").glob("*/.hydra/overrides.yaml"))) == 1
@@ -333,6 +334,14 @@ def test_replay_slices_stay_in_one_trajectory_of_interleaved_workers(tmp_path, s
     assert script.next_trajectory_id(buffer) == 2
 
 
+def test_device_auto_is_cuda_where_there_is_a_gpu_else_the_cpu(script):
+    expected = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    assert script.resolve_device("auto") == expected
+    assert script.resolve_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="device='cuda:99' cannot be used here"):
+        script.resolve_device("cuda:99")
+
+
 def test_episode_length_of_a_gym_task_counts_agent_steps(script):
     pytest.importorskip("gymnasium")
     from torchrl_dmwm import make_env
@@ -347,6 +356,12 @@ def test_episode_length_of_a_gym_task_counts_agent_steps(script):
         (["eval_every=0"], "eval_every=0: must be >= 1"),
         (["collect_interval=0", "checkpoint_every=-1"], "collect_interval=0, checkpoint_every=-1"),
         (["batch_length=13"], "batch_length=13 is longer than an episode (12 agent steps)"),
+        (["device=gpu0"], "device='gpu0' cannot be used here"),
+        pytest.param(
+            ["device=cuda"],
+            "device='cuda' cannot be used here",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA"),
+        ),
     ],
 )
 def test_bad_counts_are_refused_before_anything_runs(tmp_path, bad, message):
