@@ -13,9 +13,10 @@ state 30, hidden 200, actor 4×200, value 3×200; LINN at its default sizes, dep
 - ``dmwm+logic``: the same env with :class:`~torchrl_dmwm.envs.LogicConsistency` appended
   (consistency at every imagined step, no reward shaping),
 
-each in fp32 and under ``torch.autocast("cpu", torch.bfloat16)`` (forward passes; backward and
-optimiser steps outside), with the ratio to TorchRL fp32. Targets: the transform adds at most
-10 % to ``dmwm`` (same dtype); ``dmwm`` bf16 is at least 1.5x faster than TorchRL fp32.
+each in fp32 and under ``torch.autocast(<device type>, torch.bfloat16)`` (forward passes;
+backward and optimiser steps outside), with the ratio to TorchRL fp32. Targets: the transform
+adds at most 10 % to ``dmwm`` (same dtype); ``dmwm`` bf16 is at least 1.5x faster than TorchRL
+fp32.
 
 Other processes share this machine's two cores, so the variants are run in turn within each
 repeat (rotating the order) and every time is a median over the repeats, with the phases of
@@ -48,7 +49,8 @@ oneDNN's fused ``_linear_pointwise`` binary add (0.98x of ``addmm``).
 
 Run: ``python benchmarks/bench_imagination.py`` (or ``python -m benchmarks.bench_imagination``);
 ``run(args)`` returns the table rows. ``--threads 1 --clock cpu`` gives steadier ratios on a
-loaded machine.
+loaded machine. ``--device cuda`` runs every variant on a GPU (wall clock, synchronised at each
+phase and around each transform step).
 """
 
 from __future__ import annotations
@@ -73,15 +75,25 @@ from torchrl.envs import TransformedEnv  # noqa: E402
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss  # noqa: E402
 
 from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency  # noqa: E402
-from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
+from torchrl_dmwm.hardware import cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value  # noqa: E402
 from torchrl_dmwm.modules.logic import LINN  # noqa: E402
 from torchrl_dmwm.modules.world_model import DMWMWorldModel  # noqa: E402
 
 try:  # run as ``python -m benchmarks.bench_imagination`` or imported by the combined benchmark
-    from benchmarks.torchrl_reference import make_dreamer_v1, make_imagination_starts
+    from benchmarks.torchrl_reference import (
+        device_description,
+        make_dreamer_v1,
+        make_imagination_starts,
+        synced_clock,
+    )
 except ImportError:  # run as ``python benchmarks/bench_imagination.py``
-    from torchrl_reference import make_dreamer_v1, make_imagination_starts
+    from torchrl_reference import (
+        device_description,
+        make_dreamer_v1,
+        make_imagination_starts,
+        synced_clock,
+    )
 
 __all__ = ["add_arguments", "run", "format_table", "main"]
 
@@ -106,6 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     )
     group.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     group.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    group.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N (wall clock only)")
     return parser
 
 
@@ -138,7 +151,7 @@ class _TimedLogicConsistency(LogicConsistency):
 
 
 def _torchrl(args) -> _Setup:
-    model = make_dreamer_v1(action_dim=args.action_dim, horizon=args.horizon)
+    model = make_dreamer_v1(action_dim=args.action_dim, horizon=args.horizon, device=args.device)
     return _Setup(
         model.actor_loss,
         model.value_loss,
@@ -150,14 +163,15 @@ def _torchrl(args) -> _Setup:
 
 
 def _dmwm(args, logic: bool) -> _Setup:
-    world_model = DMWMWorldModel((5,), args.action_dim)  # paper sizes; only prior + reward run
+    # paper sizes; only prior + reward run
+    world_model = DMWMWorldModel((5,), args.action_dim).to(args.device)
     env, transform = DMWMImaginationEnv(world_model), None
     if logic:
-        linn = LINN(world_model.feature_dim, args.action_dim, depth=args.depth)
+        linn = LINN(world_model.feature_dim, args.action_dim, depth=args.depth).to(args.device)
         transform = _TimedLogicConsistency(linn)
         env = TransformedEnv(env, transform)
-    actor = make_actor(Bounded(-1.0, 1.0, (args.action_dim,)))
-    value = make_value()
+    actor = make_actor(Bounded(-1.0, 1.0, (args.action_dim,))).to(args.device)
+    value = make_value().to(args.device)
     actor_loss = DreamerActorLoss(actor, value, env, imagination_horizon=args.horizon)
     actor_loss.make_value_estimator(gamma=0.99, lmbda=0.95)
     value_loss = DreamerValueLoss(value, discount_loss=True, gamma=0.99)
@@ -172,9 +186,9 @@ def _dmwm(args, logic: bool) -> _Setup:
     )
 
 
-def _autocast(dtype: str):
+def _autocast(dtype: str, device: torch.device):
     if dtype == "bf16":
-        return torch.autocast("cpu", torch.bfloat16)
+        return torch.autocast(device.type, torch.bfloat16)
     return contextlib.nullcontext()
 
 
@@ -195,7 +209,7 @@ def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[
         times[name] = times.get(name, 0.0) + now - clock
         clock = now
 
-    with _autocast(dtype):
+    with _autocast(dtype, starts.device):
         actor_td, fake_data = setup.actor_loss(starts)
     lap("rollout")
     setup.actor_opt.zero_grad(set_to_none=True)
@@ -204,7 +218,7 @@ def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[
     nn.utils.clip_grad_norm_(setup.actor.parameters(), setup.grad_clip)
     setup.actor_opt.step()
     lap("optim")
-    with _autocast(dtype):
+    with _autocast(dtype, starts.device):
         value_td, _ = setup.value_loss(fake_data)
     setup.value_opt.zero_grad(set_to_none=True)
     value_td["loss_value"].backward()
@@ -233,8 +247,12 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
     args = argparse.Namespace(**{**vars(defaults), **vars(args or argparse.Namespace())})
     if args.threads:
         torch.set_num_threads(args.threads)
+    args.device = torch.device(args.device)
+    if args.device.type == "cuda" and args.clock == "cpu":
+        raise ValueError("--clock cpu times the host only: use the wall clock on a GPU.")
     torch.manual_seed(0)
     starts = make_imagination_starts(args.starts, generator=torch.Generator().manual_seed(0))
+    starts = starts.to(args.device)
     builders = {
         "torchrl": lambda: _torchrl(args),
         "dmwm": lambda: _dmwm(args, logic=False),
@@ -242,7 +260,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
     }
     cases = [(v, d) for v in args.variants for d in args.dtypes]
     setups = {variant: builders[variant]() for variant in args.variants}
-    timer = time.process_time if args.clock == "cpu" else time.perf_counter
+    timer = time.process_time if args.clock == "cpu" else synced_clock(args.device)
     for variant, dtype in cases:  # warm-up (allocator, lazy caches)
         _update(setups[variant], starts, dtype)
     samples = {case: [] for case in cases}
@@ -278,7 +296,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
             target, ok = "<= 1.10x dmwm", ratio_dmwm <= 1.10
         elif variant == "dmwm" and dtype == "bf16" and ratio is not None:
             target, ok = ">= 1.5x faster than torchrl fp32", ratio <= 1 / 1.5
-            if not cpu_has_native_bf16():
+            if args.device.type == "cpu" and not cpu_has_native_bf16():
                 target += " [no native bf16 on this CPU]"
         rows.append(
             dict(
@@ -329,7 +347,7 @@ def main(argv: list[str] | None = None) -> None:
         f"H {args.horizon}, action dim {args.action_dim}, LINN depth {args.depth}; medians of "
         f"{args.repeats} interleaved repeats, {args.clock} clock"
     )
-    print(cpu_description())
+    print(device_description(args.device))
     print(format_table(run(args)))
 
 

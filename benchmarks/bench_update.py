@@ -11,6 +11,7 @@ Sections (each also runs standalone, with its own options):
 
     python benchmarks/bench_update.py                        # all sections, default options
     python benchmarks/bench_update.py --sections world_model --quick
+    python benchmarks/bench_update.py --sections world_model imagination --device cuda
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import bench_imagination, bench_linn, bench_world_model  # noqa: E402
-from torchrl_dmwm.hardware import cpu_description  # noqa: E402
+from benchmarks.torchrl_reference import device_description  # noqa: E402
 
 SECTIONS = {
     "world_model": bench_world_model,
@@ -39,13 +40,18 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sections", nargs="+", default=list(SECTIONS), choices=SECTIONS)
     parser.add_argument("--quick", action="store_true", help="world model: 16x50 only")
+    parser.add_argument(
+        "--device", default="cpu", help="world model and imagination: cpu, cuda, cuda:N"
+    )
     args = parser.parse_args(argv)
-    print(cpu_description())
+    print(device_description(args.device))
     for name in args.sections:
         module = SECTIONS[name]
         section_args = module.add_arguments(argparse.ArgumentParser()).parse_args([])
         if name == "world_model":
             section_args.quick = args.quick
+        if hasattr(section_args, "device"):  # the LINN section runs on the CPU
+            section_args.device = args.device
         rows = module.run(section_args)
         print(f"\n## {name}\n")
         print(module.format_table(rows))

@@ -5,8 +5,9 @@ reconstruction, reward), backward, grad clip 100 and an Adam step. TorchRL's sid
 ``DreamerModelLoss`` on its ``RSSMRollout`` / ``ObsEncoder`` / ``ObsDecoder`` / ``MLP`` modules
 (``benchmarks/torchrl_reference.py``); ours is :class:`~torchrl_dmwm.DMWMLoss` with every logic
 weight at 0 (so LINN is not evaluated: the System 1 cost only) on :class:`DMWMWorldModel`, at
-the paper's sizes. bf16 runs under ``torch.autocast("cpu", torch.bfloat16)`` with channels_last
-convolutions; its loss values are compared with the fp32 ones on the same batch and noise.
+the paper's sizes. bf16 runs under ``torch.autocast(<device type>, torch.bfloat16)`` with
+channels_last convolutions; its loss values are compared with the fp32 ones on the same batch
+and noise.
 TorchRL's update is also timed under bf16 autocast (its sota Dreamer config's ``use_autocast``):
 the ``speedup`` column is against TorchRL fp32 (issue 6's baseline), the note of our bf16 row
 gives the same-precision ratio.
@@ -14,6 +15,7 @@ gives the same-precision ratio.
     python benchmarks/bench_world_model.py               # 16x50 and 50x64, state and pixels
     python benchmarks/bench_world_model.py --quick       # 16x50 only
     python benchmarks/bench_world_model.py --obs state --threads 1 --repeats 6
+    python benchmarks/bench_world_model.py --obs pixels --device cuda   # on a GPU
 
 The four variants are timed round by round (TorchRL fp32 / bf16, ours fp32 / bf16, then
 again), medians over
@@ -37,12 +39,13 @@ import torch  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 
 from benchmarks.torchrl_reference import (  # noqa: E402
+    device_description,
     interleaved_times,
     make_dreamer_v1,
     make_replay_batch,
+    synced_clock,
 )
 from torchrl_dmwm import LINN, DMWMLoss, DMWMOptimizers, DMWMWorldModel  # noqa: E402
-from torchrl_dmwm.hardware import cpu_description  # noqa: E402
 
 MODEL_TERMS = ("loss_model_dyn", "loss_model_rep", "loss_model_reco", "loss_model_reward")
 
@@ -52,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--obs", choices=("both", "state", "pixels"), default="both")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N")
     return parser
 
 
@@ -64,10 +68,10 @@ def our_batch(reference: TensorDict, pixels: bool) -> TensorDict:
     return batch
 
 
-def our_update(pixels: bool):
-    """DMWM System 1 update at paper sizes; returns ``(step_fn(bf16) -> losses, batch)``."""
-    world_model = DMWMWorldModel((3, 64, 64) if pixels else (5,), 1)
-    linn = LINN(world_model.feature_dim, 1)
+def our_update(pixels: bool, device: torch.device):
+    """DMWM System 1 update at paper sizes; returns ``(step_fn(bf16) -> losses, loss)``."""
+    world_model = DMWMWorldModel((3, 64, 64) if pixels else (5,), 1).to(device)
+    linn = LINN(world_model.feature_dim, 1).to(device)
     loss = DMWMLoss(
         world_model,
         linn,
@@ -78,7 +82,7 @@ def our_update(pixels: bool):
     optim = DMWMOptimizers(loss)
 
     def step(batch: TensorDict, bf16: bool) -> TensorDict:
-        with torch.autocast("cpu", torch.bfloat16, enabled=bf16):
+        with torch.autocast(device.type, torch.bfloat16, enabled=bf16):
             losses = loss(batch)
         optim.step(losses)
         return losses.detach()
@@ -88,20 +92,21 @@ def our_update(pixels: bool):
 
 def torchrl_bf16(reference, data: TensorDict) -> TensorDict:
     """TorchRL's world-model update under bf16 autocast (its sota config's ``use_autocast``)."""
-    with torch.autocast("cpu", torch.bfloat16):
+    with torch.autocast(data.device.type, torch.bfloat16):
         return reference.world_model_update(data)
 
 
 def run(args: argparse.Namespace | None = None) -> list[dict]:
     args = args or add_arguments(argparse.ArgumentParser()).parse_args([])
     torch.set_num_threads(args.threads)
+    device = torch.device(getattr(args, "device", "cpu"))
     sizes = [(16, 50)] if args.quick else [(16, 50), (50, 64)]
     rows = []
     for pixels in {"both": (False, True), "state": (False,), "pixels": (True,)}[args.obs]:
-        reference = make_dreamer_v1(pixels=pixels)
-        step, loss = our_update(pixels)
+        reference = make_dreamer_v1(pixels=pixels, device=device)
+        step, loss = our_update(pixels, device)
         for batch_size, steps in sizes:
-            data = make_replay_batch(batch_size, steps, pixels=pixels)
+            data = make_replay_batch(batch_size, steps, pixels=pixels).to(device)
             ours = our_batch(data, pixels)
             # cheap cases get more rounds: their ratios are the noisiest
             rounds = args.repeats * (5 if not pixels else 2 if batch_size == 16 else 1)
@@ -113,6 +118,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
                     "bf16": partial(step, ours, True),
                 },
                 rounds,
+                clock=synced_clock(device),
             )
             torchrl_s, torchrl_bf16_s, fp32_s, bf16_s = (
                 statistics.median(times[k]) for k in ("torchrl", "torchrl_bf16", "fp32", "bf16")
@@ -123,7 +129,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
                 torch.manual_seed(0)
                 exact = loss(ours)
                 torch.manual_seed(0)
-                with torch.autocast("cpu", torch.bfloat16):
+                with torch.autocast(device.type, torch.bfloat16):
                     rounded = loss(ours)
             loss.train()
             rel = max(
@@ -167,8 +173,9 @@ def format_table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     args = add_arguments(argparse.ArgumentParser(description=__doc__.splitlines()[0]))
-    print(cpu_description())
-    print(format_table(run(args.parse_args(argv))))
+    args = args.parse_args(argv)
+    print(device_description(args.device))
+    print(format_table(run(args)))
 
 
 if __name__ == "__main__":

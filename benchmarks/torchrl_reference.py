@@ -67,14 +67,18 @@ from torchrl.modules import (
 )
 from torchrl.objectives import DreamerActorLoss, DreamerModelLoss, DreamerValueLoss
 
+from torchrl_dmwm.hardware import cpu_description
+
 __all__ = [
     "PAPER_SIZES",
     "DreamerV1",
     "Timing",
+    "device_description",
     "make_dreamer_v1",
     "make_replay_batch",
     "make_imagination_starts",
     "median_time",
+    "synced_clock",
     "time_world_model_update",
     "time_actor_value_update",
 ]
@@ -200,6 +204,7 @@ def make_dreamer_v1(
     horizon: int = 30,
     gamma: float = 0.99,
     lmbda: float = 0.95,
+    device: torch.device | str = "cpu",
 ) -> DreamerV1:
     """Builds TorchRL's Dreamer-v1 (world model, imagination env, actor, value, losses, optimisers).
 
@@ -215,6 +220,7 @@ def make_dreamer_v1(
         horizon: imagination horizon of ``DreamerActorLoss``.
         gamma: discount.
         lmbda: λ of the λ-returns.
+        device: where the modules (and the imagination env's specs) live.
 
     Returns:
         A :class:`DreamerV1`.
@@ -343,6 +349,8 @@ def make_dreamer_v1(
     )
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):  # DreamerActor is lazy
         actor(TensorDict(state=torch.zeros(1, state_dim), belief=torch.zeros(1, belief_dim)))
+    for module in (world_model, model_based_env, actor, value):  # before the optimisers
+        module.to(device)
 
     model_loss = DreamerModelLoss(world_model)
     if not pixels:
@@ -450,6 +458,27 @@ def median_time(fn: Callable[[], object], *, repeats: int = 5, warmup: int = 1) 
         fn()
         runs.append(time.perf_counter() - start)
     return Timing(statistics.median(runs), runs)
+
+
+def device_description(device: torch.device | str) -> str:
+    """The CPU's description, or the GPU's name and torch's CUDA version on a CUDA device."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}"
+    return cpu_description()
+
+
+def synced_clock(device: torch.device | str) -> Callable[[], float]:
+    """``time.perf_counter`` that first waits for ``device``'s queued kernels (CUDA is async)."""
+    device = torch.device(device)
+    if device.type != "cuda":
+        return time.perf_counter
+
+    def clock() -> float:
+        torch.cuda.synchronize(device)
+        return time.perf_counter()
+
+    return clock
 
 
 def interleaved_times(
