@@ -50,7 +50,8 @@ oneDNN's fused ``_linear_pointwise`` binary add (0.98x of ``addmm``).
 Run: ``python benchmarks/bench_imagination.py`` (or ``python -m benchmarks.bench_imagination``);
 ``run(args)`` returns the table rows. ``--threads 1 --clock cpu`` gives steadier ratios on a
 loaded machine. ``--device cuda`` runs every variant on a GPU (wall clock, synchronised at each
-phase and around each transform step).
+phase; the "in LC" share is not measured there: timing inside the transform's steps would
+add two synchronisations to each of them, which the other variants do not pay).
 """
 
 from __future__ import annotations
@@ -150,6 +151,10 @@ class _TimedLogicConsistency(LogicConsistency):
             self.seconds += self.timer() - start
 
 
+def _no_clock() -> float:
+    return 0.0
+
+
 def _torchrl(args) -> _Setup:
     model = make_dreamer_v1(action_dim=args.action_dim, horizon=args.horizon, device=args.device)
     return _Setup(
@@ -195,12 +200,15 @@ def _autocast(dtype: str, device: torch.device):
 def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[str, float]:
     """One actor + value update; returns the seconds of each phase (by ``timer``).
 
-    With a ``LogicConsistency`` env, ``"transform"`` is the part of the rollout spent in its
-    steps (already inside ``"rollout"``).
+    With a ``LogicConsistency`` env on the CPU, ``"transform"`` is the part of the rollout spent
+    in its steps (already inside ``"rollout"``).
     """
     times = {}
+    # on a GPU a clock inside the transform's steps would synchronise them: not timed there
+    time_transform = setup.transform is not None and starts.device.type == "cpu"
     if setup.transform is not None:
-        setup.transform.timer, setup.transform.seconds = timer, 0.0
+        setup.transform.timer = timer if time_transform else _no_clock
+        setup.transform.seconds = 0.0
     clock = timer()
 
     def lap(name):
@@ -227,7 +235,7 @@ def _update(setup: _Setup, starts, dtype: str, timer=time.perf_counter) -> dict[
     setup.value_opt.step()
     lap("optim")
     times["total"] = sum(times.values())
-    if setup.transform is not None:
+    if time_transform:
         times["transform"] = setup.transform.seconds
     return times
 
@@ -286,7 +294,7 @@ def run(args: argparse.Namespace | None = None) -> list[dict]:
         runs = samples[(variant, dtype)]
         share = (
             statistics.median(r["transform"] / r["total"] for r in runs)
-            if setups[variant].transform is not None
+            if setups[variant].transform is not None and args.device.type == "cpu"
             else None
         )
         ratio = paired((variant, dtype), ("torchrl", "fp32"))

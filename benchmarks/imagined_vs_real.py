@@ -121,7 +121,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
-    checkpoint = torch.load(args.run_dir / "checkpoints" / "last.pt", weights_only=False)
+    checkpoint = torch.load(
+        args.run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=False
+    )
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"]).eval()
     steps = 10_000  # the env's own limit ends the episode
     env = checkpoint_env(checkpoint, args.seed)

@@ -61,7 +61,9 @@ SETTINGS = {
 
 def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
     """``count`` replay slices of ``length`` steps as posterior features and actions."""
-    checkpoint = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)
+    checkpoint = torch.load(
+        run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=False
+    )
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
     capacity = int(checkpoint["config"]["replay_size"])  # loads() needs the run's capacity
     with tempfile.TemporaryDirectory() as scratch:  # the run's own replay files stay untouched

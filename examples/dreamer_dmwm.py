@@ -202,11 +202,13 @@ def build_collector(
     """
     devices = dict(env_device="cpu", policy_device=device, storing_device="cpu")
     if cfg.collector == "multi_async":
+        # the workers get this CPU primer, not the policy (its specs may be on a GPU)
+        primer = policy.make_tensordict_primer()
 
         def make_worker_env(worker: int):
             torch.set_num_threads(1)  # spinning torch threads starve the software renderer
             worker_env = build_env(cfg, seed + worker)
-            worker_env.append_transform(policy.make_tensordict_primer())
+            worker_env.append_transform(primer.clone())
             return worker_env
 
         return MultiAsyncCollector(
@@ -470,10 +472,18 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             "that the planner's imagined rewards lack; set one of them off."
         )
     device = resolve_device(cfg.device)
+    if device.type == "cuda":  # TorchRL's collectors synchronise the current device
+        torch.cuda.set_device(device)
     if cfg.bf16 and device.type == "cpu" and not cpu_has_native_bf16():
         warnings.warn(
             f"bf16=true, but this CPU has no bf16 instructions (AMX / AVX512-BF16): the "
             f"updates will be slower than in fp32 ({cpu_description()}).",
+            stacklevel=2,
+        )
+    if cfg.bf16 and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        warnings.warn(
+            f"bf16=true, but {torch.cuda.get_device_name(device)} has no native bf16: the "
+            "updates will be slower than in fp32.",
             stacklevel=2,
         )
     OmegaConf.save(cfg, run_dir / "config.yaml")

@@ -342,6 +342,25 @@ def test_reset_clears_the_window():
     assert_matches_batch(linn, both)
 
 
+def test_a_rollout_reads_its_step_counts_only_after_the_reset(monkeypatch):
+    # continuing from its own last output the transform does not look at the step values: on a
+    # GPU each look would wait for the device at every imagined step
+    wm = make_world_model()
+    env = logic_env(wm, make_linn(wm).eval())
+    actor, _ = make_actor_value()
+    reads, aminmax = [], torch.Tensor.aminmax
+
+    def counted(self, *args, **kwargs):
+        reads.append(tuple(self.shape))
+        return aminmax(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "aminmax", counted)
+    data = rollout(env, actor, make_starts(4), 6)
+    assert reads == [(4, 1)]  # the first step's, from the reset
+    assert data["next", "logic", "step"][0].flatten().tolist() == [1, 2, 3, 4, 5, 6]
+    assert_matches_batch(env.transform.linn, data)
+
+
 def test_interleaved_rollouts_raise():
     wm = make_world_model()
     env = logic_env(wm, make_linn(wm).eval())

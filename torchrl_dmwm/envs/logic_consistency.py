@@ -133,6 +133,7 @@ class LogicConsistency(Transform):
         self._history: list[Tensor] | None = None
         self._v_next: Tensor | None = None  # E_s(f_{t+1}) of the last step = v of the next one
         self._last_belief: Tensor | None = None
+        self._last_step: Tensor | None = None  # the step count this transform last wrote
         self._batch: torch.Size | None = None
 
     @property
@@ -234,6 +235,8 @@ class LogicConsistency(Transform):
         """Whether this step continues the held rollout (``False``: start a fresh chain)."""
         if step is None:
             return False
+        if step is self._last_step and belief is self._last_belief and batch == self._batch:
+            return True  # this transform's own last output: no look at (and wait for) the values
         low, high = (int(x) for x in step.aminmax())
         if high == 0:
             return False
@@ -322,6 +325,7 @@ class LogicConsistency(Transform):
             next_tensordict.set(DEPTH0_KEY, depth0.reshape(*batch, 1))
         count = torch.full((*batch, 1), self._count, dtype=torch.int64, device=state.device)
         next_tensordict.set(STEP_KEY, count)
+        self._last_step = count
         if self.reward_shaping > 0:
             reward = self._get(next_tensordict, self.reward_key)
             bonus = self.reward_shaping * torch.log(consistency).reshape(*batch, 1)
