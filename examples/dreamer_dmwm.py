@@ -46,6 +46,7 @@ from torchrl.envs import StepCounter, TransformedEnv  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators  # noqa: E402
 from torchrl.record.loggers import CSVLogger, get_logger  # noqa: E402
+from torchrl.weight_update import SharedMemWeightSyncScheme  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from dmwm_config import TrainConfig, register_configs  # noqa: E402
@@ -196,9 +197,11 @@ def build_collector(
     """One episode per batch; random actions for the seed episodes (Algorithm 1).
 
     ``env`` is the single collector's env; ``multi_async`` workers build their own, worker ``i``
-    seeded ``seed + i``, with the policy's recurrent-state primer like ``env``. The envs step on
-    the CPU and the policy acts on ``device`` (TorchRL's collectors move the data between them);
-    episodes are stored on the CPU, where the replay buffer is.
+    seeded ``seed + i``, with the policy's recurrent-state primer like ``env``; they keep their
+    own copy of the weights, refreshed by ``update_policy_weights_()`` after each round of
+    updates (not the trainer's weights read in place, mid-update). The envs step on the CPU and
+    the policy acts on ``device`` (TorchRL's collectors move the data between them); episodes
+    are stored on the CPU, where the replay buffer is.
     """
     devices = dict(env_device="cpu", policy_device=device, storing_device="cpu")
     if cfg.collector == "multi_async":
@@ -217,6 +220,7 @@ def build_collector(
             frames_per_batch=frames_per_episode,
             total_frames=total_frames,
             init_random_frames=random_frames,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **devices,
         )
     return Collector(
