@@ -476,8 +476,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             "that the planner's imagined rewards lack; set one of them off."
         )
     device = resolve_device(cfg.device)
-    if device.type == "cuda":  # TorchRL's collectors synchronise the current device
-        torch.cuda.set_device(device)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # TorchRL's collectors synchronise the current device
+        torch.backends.cudnn.benchmark = True  # the convolutions see a few fixed shapes
     if cfg.bf16 and device.type == "cpu" and not cpu_has_native_bf16():
         warnings.warn(
             f"bf16=true, but this CPU has no bf16 instructions (AMX / AVX512-BF16): the "
