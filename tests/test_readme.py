@@ -25,7 +25,7 @@ def test_composition_example_trains(capsys):
     exec(compile(example, str(README), "exec"), namespace)
     losses = namespace["losses"]
     assert torch.isfinite(losses["loss_model_reco"])
-    assert 0 < namespace["imagined_consistency"] < 1  # LogicConsistency scored the imagination
+    assert 0 < namespace["consistency"] < 1  # LogicConsistency scored the imagination
     printed = capsys.readouterr().out.strip().splitlines()
     assert len(printed) >= 3  # every batch after the two seed batches trains and reports
 
