@@ -272,7 +272,7 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
     assert f"{run_dir} already holds a run" in stderr
     # the resume override may only extend the budgets
     stderr = run_failing([f"resume={run_dir}", "max_updates=3", "batch_size=4"], tmp_path)
-    assert "resume: only total_env_steps, max_updates, progress can be overridden" in stderr
+    assert "resume: only total_env_steps, max_updates, progress, device can be" in stderr
     assert "batch_size=4" in stderr
     stderr = run_failing([f"resume={run_dir}", "max_updates=2"], tmp_path)
     assert "resume: the run is done (" in stderr and "2 updates" in stderr
