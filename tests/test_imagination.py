@@ -52,11 +52,14 @@ def rollout(env, actor, starts, steps):
 
 
 def batch_consistency(linn, data, depth=None):
-    """``LINN.consistency`` on the rollout's features [start, next_0, ..., next_{T-1}]."""
+    """``LINN.consistency`` on the rollout's features [start, next_0, ..., next_{T-1}].
+
+    In LINN's deterministic operator order, as the transform scores (LINN may be training).
+    """
     start = torch.cat([data["belief"], data["state"]], -1)[..., :1, :]
     following = torch.cat([data["next", "belief"], data["next", "state"]], -1)
     features = torch.cat([start, following], -2)
-    with torch.no_grad():
+    with torch.no_grad(), linn.deterministic_order():
         return linn.consistency(features, data["action"], depth=depth)
 
 
@@ -173,6 +176,30 @@ def test_logic_consistency_refuses_a_linn_of_other_sizes():
 
 
 # ---------------------------------------------------------------------- rollouts
+
+
+def test_the_env_leaves_the_shared_linn_in_training_mode():
+    """TorchRL's TransformedEnv puts its transforms in eval mode: not the LINN they share.
+
+    DMWMLoss trains that LINN with the random AND / OR input swap of training mode; before the
+    fix, building the imagination env switched it off for the whole run.
+    """
+    wm = make_world_model()
+    linn = make_linn(wm)
+    env = logic_env(wm, linn)
+    assert linn.training and linn.and_op.training and not env.transform.training
+    env.eval()
+    assert linn.training
+    linn.eval()
+    env.train()
+    assert not linn.training and env.transform.training
+    linn.train()
+    starts = make_starts(6)
+    actor, _ = make_actor_value()
+    data = rollout(env, actor, starts, 4)  # the scores keep LINN's deterministic order
+    torch.testing.assert_close(
+        data["next", "logic", "consistency"].squeeze(-1), batch_consistency(linn, data)
+    )
 
 
 @pytest.mark.parametrize("shape", [(6,), (2, 3)])

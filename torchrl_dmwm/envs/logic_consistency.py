@@ -122,6 +122,19 @@ class LogicConsistency(Transform):
         self._fused_checked = False
         self._clear()
 
+    def train(self, mode: bool = True) -> LogicConsistency:
+        """Set this transform's mode, not the mode of the LINN it shares with its owner.
+
+        TorchRL's ``TransformedEnv`` puts every transform it receives in eval mode, and
+        ``nn.Module.train`` would pass that on to the LINN, which ``DMWMLoss`` trains with the
+        random AND / OR input swap of training mode (DESIGN §2). The scores here use LINN's
+        deterministic order in either mode, so the LINN's own mode is left to its owner.
+        """
+        if not isinstance(mode, bool):
+            raise ValueError(f"training mode is expected to be boolean, got {mode!r}.")
+        self.training = mode  # the LINN is this transform's only submodule
+        return self
+
     # ------------------------------------------------------------------ window state
     def _clear(self) -> None:
         self._count = 0  # compositions pushed since the start of the rollout
