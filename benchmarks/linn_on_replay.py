@@ -59,14 +59,17 @@ SETTINGS = {
 }
 
 
-def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
-    """``count`` replay slices of ``length`` steps as posterior features and actions."""
+def replay_slices(run_dir: Path, count: int, length: int, seed: int):
+    """The run's trained agent and ``count`` replay slices of ``length`` steps, ``[count, length]``.
+
+    The replay files are read into a scratch copy: the run's own stay untouched.
+    """
     checkpoint = torch.load(
         run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=False
     )
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
     capacity = int(checkpoint["config"]["replay_size"])  # loads() needs the run's capacity
-    with tempfile.TemporaryDirectory() as scratch:  # the run's own replay files stay untouched
+    with tempfile.TemporaryDirectory() as scratch:
         buffer = TensorDictReplayBuffer(
             storage=LazyMemmapStorage(capacity, scratch_dir=scratch),
             sampler=SliceSampler(slice_len=length, end_key=("next", "done"), strict_length=True),
@@ -76,6 +79,12 @@ def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
         torch.manual_seed(seed)
         batch = buffer.sample(count * length).reshape(count, length).clone()
     batch.set("is_init", torch.zeros(count, length, 1, dtype=torch.bool))
+    return agent, batch
+
+
+def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
+    """``count`` replay slices of ``length`` steps as posterior features and actions."""
+    agent, batch = replay_slices(run_dir, count, length, seed)
     features = filter_posterior(agent.world_model, batch).get(("next", "features"))
     return agent, features, batch.get("action")[:, 1:]
 

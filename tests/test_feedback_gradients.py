@@ -1,0 +1,56 @@
+"""benchmarks/feedback_gradients.py measures the feedback terms' pull on System 1."""
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from benchmarks.feedback_gradients import S1_TERMS, feedback_loss, gradient_norms
+from tests.test_loss import make_batch
+from torchrl_dmwm import DMWMAgent
+
+CONFIG = OmegaConf.create(
+    {
+        "world_model": {"free_nats": 0.3, "dyn_weight": 1.0, "rep_weight": 1.0},
+        "feedback": {"posterior_depth": None},
+        "imagination_horizon": 3,
+    }
+)
+
+
+@pytest.fixture
+def agent():
+    torch.manual_seed(0)
+    sizes = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=16)
+    linn = dict(logic_dim=8, embed_hidden=16, op_hidden=8, depth=2)
+    return DMWMAgent((5,), [-1.0, -1.0], [1.0, 1.0], world_model=sizes, linn=linn)
+
+
+def manual_norm(agent, batch, terms):
+    loss = feedback_loss(agent, CONFIG, starts=None)
+    agent.world_model.zero_grad(set_to_none=True)
+    torch.manual_seed(1)
+    losses = loss(batch.clone())
+    sum(losses[k] for k in terms).backward()
+    grads = [p.grad.flatten() for p in agent.world_model.parameters() if p.grad is not None]
+    return torch.cat(grads).norm().item()
+
+
+def test_norms_are_those_of_each_terms_own_backward(agent):
+    batch = make_batch(batch=4, steps=6)
+    loss = feedback_loss(agent, CONFIG, starts=None)
+    assert loss.feedback_posterior_weight == loss.feedback_imagination_weight == 1.0
+    torch.manual_seed(1)
+    stats = gradient_norms(loss, batch.clone())
+    assert stats["s1_norm"] == pytest.approx(manual_norm(agent, batch, S1_TERMS), rel=1e-5)
+    for term in ("loss_feedback_posterior", "loss_feedback_imagination"):
+        assert stats[f"{term}_norm"] == pytest.approx(manual_norm(agent, batch, (term,)), rel=1e-5)
+        assert stats[f"{term}_ratio"] == pytest.approx(stats[f"{term}_norm"] / stats["s1_norm"])
+        assert -1.0 <= stats[f"{term}_cosine"] <= 1.0
+    ceiling = torch.sigmoid(torch.tensor(1.0)).item()
+    assert stats["ceiling"] == pytest.approx(ceiling)
+    assert 1 - ceiling <= stats["consistency_posterior"] <= ceiling
+
+
+def test_no_gradient_is_kept_on_the_parameters(agent):
+    gradient_norms(feedback_loss(agent, CONFIG, starts=2), make_batch(batch=4, steps=6))
+    assert all(p.grad is None for p in agent.parameters())
