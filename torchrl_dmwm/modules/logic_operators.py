@@ -58,17 +58,6 @@ def _mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(in_features, hidden), nn.ReLU(), nn.Linear(hidden, out_features))
 
 
-def _positions(x: Tensor, lead: torch.Size, index: Tensor | None = None) -> Tensor:
-    """Flat position in ``x`` ``[..., d]`` of each entry of the broadcast ``lead`` shape, ``[N]``.
-
-    With ``index``, entry ``[..., p]`` reads ``x``'s position ``index[p]`` along dim ``-2``.
-    """
-    positions = torch.arange(x[..., 0].numel(), device=x.device).view(x.shape[:-1])
-    if index is not None:
-        positions = positions.index_select(-1, index)
-    return positions.expand(lead).reshape(-1)
-
-
 class _PermuteRows(torch.autograd.Function):
     """``x.index_select(0, perm)`` for a permutation: the backward gathers with ``inverse``.
 
@@ -184,8 +173,8 @@ class BinaryOperator(nn.Module):
     broadcast, such as the chains of every depth against the shared next state in IMPLY, take
     the ``split`` path: the first MLP layer and the low-rank factors are linear in each operand
     (``W1 [a; b] = W_a a + W_b b``), so ``y`` is projected on its own (un-broadcast) shape, and
-    under a random swap the entries are sorted by order so that each one projects ``x`` through
-    the one slot it sits in. For the bilinear cross this precomputes ``K·y`` once for the
+    under a random swap both operands are projected through both slots and each entry picks
+    its pair (``where``). For the bilinear cross this precomputes ``K·y`` once for the
     smaller operand (``d^3`` per shared vector, then ``d^2`` per broadcast element instead of
     ``d^3``).
 
@@ -281,7 +270,8 @@ class BinaryOperator(nn.Module):
 
         ``W1 [a; b] + b1 = W_a a + W_b b + b1`` and the low-rank factors ``U a``, ``V b`` are
         linear in each operand; the first slot takes ``W_a`` (and ``U``), the second ``W_b``
-        (and ``V``). The bias rides on the second slot's projections.
+        (and ``V``). The bias is zero-padded over the low-rank factors; in the deterministic
+        order it rides on the second slot's projections.
         """
         first, d = self.mlp[0], self.dim
         slot_a, slot_b, bias = first.weight[:, :d], first.weight[:, d:], first.bias
@@ -298,40 +288,34 @@ class BinaryOperator(nn.Module):
             py = py if index is None else py.index_select(-2, index)
             out = self._head_of(F.linear(x, slot_a), py)
         else:
-            out = self._sorted(x, y, shape, swap, index, slot_a, slot_b, bias)
+            out = self._swapped(x, y, swap, index, slot_a, slot_b, bias)
         if not isinstance(self.cross, BilinearCross):
             return out
         if index is not None:
             return out + self._bilinear_gathered(x, y, index, shape, swap).to(out.dtype)
         return out + self._bilinear_split(x, y, shape, swap).to(out.dtype)
 
-    def _sorted(self, x, y, shape, swap, index, slot_a, slot_b, bias) -> Tensor:
-        """The MLP (and low-rank) part with random order, entries sorted by their order.
+    def _swapped(self, x, y, swap, index, slot_a, slot_b, bias) -> Tensor:
+        """The MLP (and low-rank) part with a random order per entry: ``where`` over both slots.
 
-        Kept entries put ``x`` in the first slot, swapped ones in the second, so with the kept
-        entries first each operand needs one projection per entry (not one per slot and a
-        ``where``): ``x`` is gathered in sorted order, ``y``'s projections in both slots are a
-        table over its own vectors, and the result is scattered back.
+        Each operand is projected through both slots in one GEMM (on its own, un-broadcast
+        shape); each entry then takes its first slot from ``x`` or ``y`` and its second from
+        the other. Exactly one of the two comes from ``y``, so the bias rides on both of
+        ``y``'s projections. Sorting the entries by order instead, so that each operand is
+        projected through one slot only, saves the FLOPs and spends them on gathers: LINN's
+        loss with random swaps took 1.46x / 1.42x its deterministic time sorted, 1.44x / 1.39x
+        this way (B 16, T 50, α 10 / B 50, T 64, α 30; one thread, CPU time, sixteenth session).
         """
-        d, lead = self.dim, shape[:-1]
-        flat_swap = swap.expand(lead + (1,)).reshape(-1)
-        kept, swapped = (~flat_swap).nonzero().squeeze(1), flat_swap.nonzero().squeeze(1)
-        order = torch.cat([kept, swapped])
-        inverse = torch.empty_like(order).index_copy_(
-            0, order, torch.arange(order.shape[0], device=order.device)
-        )
-        if x.shape == shape:
-            xs = _PermuteRows.apply(x.reshape(-1, d), order, inverse)
-        else:
-            xs = x.reshape(-1, d).index_select(0, _positions(x, lead)[order])
-        x_kept, x_swapped = xs.split([kept.shape[0], swapped.shape[0]])
-        px = torch.cat([F.linear(x_kept, slot_a), F.linear(x_swapped, slot_b)])
-        # table row 2p: y_p in the second slot (kept), 2p + 1: in the first (swapped)
-        table = F.linear(y.reshape(-1, d), torch.cat([slot_b, slot_a]), torch.cat([bias, bias]))
-        rows = 2 * _positions(y, lead, index)[order] + flat_swap[order]
-        py = table.view(-1, slot_a.shape[0]).index_select(0, rows)
-        out = self._head_of(px, py)
-        return _PermuteRows.apply(out, inverse, order).view(shape)
+        k = slot_a.shape[0]
+        both = torch.cat([slot_a, slot_b])
+        px = F.linear(x, both)
+        py = F.linear(y, both, torch.cat([bias, bias]))
+        if index is not None:
+            py = py.index_select(-2, index)
+        (x_first, x_second), (y_first, y_second) = px.split(k, -1), py.split(k, -1)
+        first = torch.where(swap, y_first, x_first)
+        second = torch.where(swap, x_second, y_second)
+        return self._head_of(first, second)
 
     def _bilinear_matrices(self, flat: Tensor) -> tuple[Tensor, Tensor]:
         """``K·s`` for ``s`` ``[m, d]`` in the first and in the second slot: two ``[m, d, d]``."""
