@@ -7,7 +7,9 @@ replay slices through the frozen world model (posterior features, exactly what `
 trains LINN on), then trains a fresh LINN per setting for the same number of steps and scores
 it on held-out slices with :func:`~torchrl_dmwm.evaluation.logic_discrimination` (AUC of the
 true last transition against a mismatched next state; 0.5 = collapsed) and the regulariser
-excess (mean ``r_i - σ(-κ)``, 0 = every law holds).
+excess (mean ``r_i - σ(-κ)``, 0 = every law holds). Two AUCs: against another slice's state
+(``AUC batch``) and against an earlier state of the same slice (``AUC traj``, told apart only by
+the dynamics); ``linn.negatives_from="trajectory"`` trains on the second kind.
 
     python benchmarks/linn_on_replay.py /tmp/runs/swingup_dreamer_s0 --steps 1000
 """
@@ -35,13 +37,22 @@ from torchrl_dmwm.evaluation import (  # noqa: E402
     regulariser_satisfaction,
 )
 
-_PAPER = dict(optimizer="sgd", lr=1e-2, negatives=0, kappa=1.0, embed_hidden=200)
+_PAPER = dict(
+    optimizer="sgd", lr=1e-2, negatives=0, negatives_from="batch", kappa=1.0, embed_hidden=200
+)
 #: name -> LINN training setting; the first one is the paper's.
 SETTINGS = {
     "paper: sgd 1e-2": _PAPER,
     "sgd 1e-2, neg 4": {**_PAPER, "negatives": 4},
     "adam 1e-3": {**_PAPER, "optimizer": "adam", "lr": 1e-3},
     "adam 1e-3, neg 4": {**_PAPER, "optimizer": "adam", "lr": 1e-3, "negatives": 4},
+    "adam 1e-3, neg 4 traj": {
+        **_PAPER,
+        "optimizer": "adam",
+        "lr": 1e-3,
+        "negatives": 4,
+        "negatives_from": "trajectory",
+    },
     "adam 1e-3, neg 4, κ 5": {
         **_PAPER,
         "optimizer": "adam",
@@ -100,6 +111,7 @@ def train_linn(agent, features, actions, setting: dict, steps: int, batch: int, 
         depth=linn.depth,
         cross=linn.cross_type,
         negatives=setting["negatives"],
+        negatives_from=setting["negatives_from"],
         kappa=setting["kappa"],
         embed_hidden=setting["embed_hidden"],
     )
@@ -136,8 +148,8 @@ def main() -> None:
     test = features[args.train_slices :], actions[args.train_slices :]
     print(f"run {args.run}: {count} slices of {args.length}, depth {agent.linn.depth}")
     header = (
-        f"{'setting':<24} {'AUC':>6} {'C true':>7} {'C wrong':>8} {'sat.':>5} "
-        f"{'reg ex.':>8} {'s':>6}"
+        f"{'setting':<24} {'AUC batch':>9} {'AUC traj':>8} {'C true':>7} {'C wrong':>8} "
+        f"{'sat.':>5} {'reg ex.':>8} {'s':>6}"
     )
     print(header)
     print("-" * len(header))
@@ -148,11 +160,12 @@ def main() -> None:
         rows.append((name, linn, time.perf_counter() - start))
     for name, linn, seconds in rows:
         score = logic_discrimination(linn, *test, seed=args.seed)
+        own = logic_discrimination(linn, *test, mismatch="trajectory", seed=args.seed)
         floor = float(torch.sigmoid(torch.tensor(-float(linn.kappa))))
         excess = regulariser_satisfaction(linn, *test)["mean"] - floor
         print(
-            f"{name:<24} {score['auc']:6.3f} {score['true']:7.3f} {score['mismatched']:8.3f} "
-            f"{score['saturated']:5.2f} {excess:8.3f} {seconds:6.0f}"
+            f"{name:<24} {score['auc']:9.3f} {own['auc']:8.3f} {score['true']:7.3f} "
+            f"{score['mismatched']:8.3f} {score['saturated']:5.2f} {excess:8.3f} {seconds:6.0f}"
         )
 
 

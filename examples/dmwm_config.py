@@ -46,6 +46,8 @@ class LinnConfig:
     # tells true from mismatched next states at chance (benchmarks/linn_on_replay.py: AUC 0.48
     # after 500 steps on a run's posterior features; Adam 1e-3 + 4 negatives: 0.94).
     negatives: int = 4  # mismatched next states per step (paper: 0)
+    # batch: from any other (slice, step); trajectory: another step of the same slice (harder)
+    negatives_from: str = "batch"
     optimizer: str = "adam"  # adam | sgd (paper)
     lr: float | None = None  # None: 1e-3 for adam, 1e-2 for sgd
     weight_decay: float = 1e-5  # the parameter part of Eq. 13

@@ -153,6 +153,7 @@ def build_agent(cfg: DictConfig, env) -> DMWMAgent:
             cross=cfg.linn.cross,
             kappa=cfg.linn.kappa,
             negatives=cfg.linn.negatives,
+            negatives_from=cfg.linn.negatives_from,
             seed=cfg.seed,
         ),
         actor=dict(

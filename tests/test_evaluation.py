@@ -262,6 +262,23 @@ class TestMetrics:
         assert windows["auc"] == 1.0 and windows["true"] == 0.5
         with pytest.raises(ValueError, match="window must be in"):
             logic_discrimination(StepScorer(), features, actions, window=7)
+        # the same trajectory's earlier states (the current one included) also break f + 1
+        own = logic_discrimination(StepScorer(), features, actions, mismatch="trajectory")
+        assert own["auc"] == 1.0 and own["mismatched"] <= math.exp(-3) + 1e-6
+
+        class SameTrajectoryScorer(StepScorer):
+            """Only asks whether the next state lies near the current one (same trajectory)."""
+
+            def consistency(self, features, actions):
+                near = (features[:, 1:] - features[:, :-1]).abs().amax(-1) < 5
+                return near.float()
+
+        # it tells other trajectories apart but not the dynamics: only "trajectory" shows that
+        near = SameTrajectoryScorer()
+        assert logic_discrimination(near, features, actions)["auc"] == 1.0
+        assert logic_discrimination(near, features, actions, mismatch="trajectory")["auc"] == 0.5
+        with pytest.raises(ValueError, match="mismatch must be"):
+            logic_discrimination(StepScorer(), features, actions, mismatch="episode")
         agent, episodes = trained
         real = logic_discrimination(agent.linn, *posterior_transitions(agent.world_model, episodes))
         assert 0.0 <= real["auc"] <= 1.0 and LOW <= real["true"] <= HIGH

@@ -292,6 +292,40 @@ def test_negatives_are_folded_into_the_logic_loss(sum_depths):
     out["loss_s2"].backward()
 
 
+def test_trajectory_negatives_come_from_the_own_trajectory_at_another_step():
+    linn = make_linn(negatives=5, negatives_from="trajectory")
+    # v_next[b, t] = (b, t, ...): every entry names its own position
+    batch, steps = 3, 6
+    b, t = torch.meshgrid(torch.arange(batch), torch.arange(steps), indexing="ij")
+    v_next = torch.stack([b, t], -1).float().repeat(1, 1, D // 2)
+    torch.manual_seed(0)
+    wrong = linn._mismatched(v_next, 5)
+    assert wrong.shape == (5, batch, steps, D)
+    assert (wrong[..., 0] == b).all()  # the own trajectory
+    assert (wrong[..., 1] != t).all()  # never the own next state
+    # every other step is drawn: over 5 negatives x 3 trajectories all offsets appear
+    offsets = (wrong[..., 1] - t) % steps
+    assert set(offsets.unique().tolist()) == set(range(1, steps))
+    with pytest.raises(ValueError, match="negatives_from must be"):
+        make_linn(negatives_from="episode")
+
+
+@pytest.mark.parametrize("negatives_from", ["batch", "trajectory"])
+def test_negatives_from_either_source_train_the_logic_loss(negatives_from):
+    linn = make_linn(negatives=2, negatives_from=negatives_from)
+    features = torch.randn(2, 5, F_DIM, requires_grad=True)
+    out = linn.loss(features, torch.randn(2, 5, A_DIM))
+    assert out["logic_negatives"] > 0 and torch.isfinite(out["loss_s2"])
+    out["loss_s2"].backward()
+    assert features.grad.abs().sum() > 0
+    # a single trajectory has no other trajectory, but it has other steps
+    single = linn.loss(torch.randn(1, 5, F_DIM), torch.randn(1, 5, A_DIM))
+    assert "logic_negatives" in single
+    # one transition: no other step and no other position
+    one = make_linn(negatives=2, negatives_from=negatives_from)
+    assert "logic_negatives" not in one.loss(torch.randn(1, 2, F_DIM), torch.randn(1, 2, A_DIM))
+
+
 @pytest.mark.parametrize("cross", CROSSES)
 def test_autocast_bfloat16(cross):
     linn = make_linn(cross=cross, negatives=1)

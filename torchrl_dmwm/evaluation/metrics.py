@@ -523,14 +523,15 @@ def logic_discrimination(
     actions: Tensor,
     *,
     window: int | None = None,
+    mismatch: str = "batch",
     seed: int = 0,
 ) -> dict[str, float]:
     """Does LINN score a true last transition above one with a mismatched next state?
 
     The last step of every trajectory is scored twice by :meth:`LINN.consistency` (deepest
-    chain): as observed, and with its final features replaced by another trajectory's (a random
-    derangement). A LINN that has collapsed to ``IMPLY ≡ T`` scores both alike (AUC 0.5) even
-    when its consistency is at the ``sigmoid(kappa)`` ceiling.
+    chain): as observed, and with its final features replaced by a mismatched state. A LINN that
+    has collapsed to ``IMPLY ≡ T`` scores both alike (AUC 0.5) even when its consistency is at
+    the ``sigmoid(kappa)`` ceiling.
 
     Args:
         linn: the :class:`LINN`.
@@ -539,7 +540,11 @@ def logic_discrimination(
         window: if set, every run of ``window`` consecutive steps of every trajectory is scored
             (on its last transition) instead of the trajectories' last steps only: more samples
             from a few long episodes. ``linn.depth + 2`` gives every scored step a full chain.
-        seed: seeds the derangement.
+        mismatch: ``"batch"`` takes another trajectory's final features (a random derangement);
+            ``"trajectory"`` takes the same trajectory's features at a random earlier step
+            (``T - 2``, the current state, included): the harder test, told apart only by the
+            dynamics.
+        seed: seeds the mismatch.
 
     Returns:
         ``{"auc", "true", "mismatched", "saturated"}``: the AUC, both mean consistencies, and the
@@ -547,6 +552,8 @@ def logic_discrimination(
     """
     if features.ndim != 3:
         raise ValueError(f"logic_discrimination needs [N, T, F] features, got {features.shape}.")
+    if mismatch not in ("batch", "trajectory"):
+        raise ValueError(f"mismatch must be 'batch' or 'trajectory', got {mismatch!r}.")
     if window is not None:
         if not 2 <= window <= features.shape[1]:
             raise ValueError(f"window must be in [2, T = {features.shape[1]}], got {window}.")
@@ -558,14 +565,18 @@ def logic_discrimination(
         raise ValueError(
             f"logic_discrimination needs N >= 2 trajectories (or windows), got {features.shape}."
         )
-    count = features.shape[0]
+    count, steps = features.shape[:2]
     generator = torch.Generator().manual_seed(seed)
-    shift = torch.randint(1, count, (), generator=generator)
-    order = torch.randperm(count, generator=generator)
-    donor = torch.empty_like(order)
-    donor[order] = order.roll(-int(shift))  # no trajectory keeps its own final state
     mismatched = features.clone()
-    mismatched[:, -1] = features[donor.to(features.device), -1]
+    if mismatch == "trajectory":
+        earlier = torch.randint(0, steps - 1, (count,), generator=generator).to(features.device)
+        mismatched[:, -1] = features[torch.arange(count, device=features.device), earlier]
+    else:
+        shift = torch.randint(1, count, (), generator=generator)
+        order = torch.randperm(count, generator=generator)
+        donor = torch.empty_like(order)
+        donor[order] = order.roll(-int(shift))  # no trajectory keeps its own final state
+        mismatched[:, -1] = features[donor.to(features.device), -1]
     with _eval_mode(linn):
         true = linn.consistency(features, actions)[:, -1].float()
         wrong = linn.consistency(mismatched, actions)[:, -1].float()

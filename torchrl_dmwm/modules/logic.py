@@ -52,6 +52,9 @@ class LINN(nn.Module):
         kappa: sharpness of ``Sim`` (scores in ``[sigmoid(-kappa), sigmoid(kappa)]``).
         negatives: number of mismatched next states per step that must be implied false (BCE as
             in Shi et al. 2020); ``0`` is the paper's setting.
+        negatives_from: where a mismatched next state comes from: ``"batch"`` (default) any
+            other ``(batch, time)`` position; ``"trajectory"`` another step of the same
+            trajectory, a harder negative that only the dynamics tell apart (not in the paper).
         sum_depths: if ``True`` the logic loss sums over every depth ``0..depth`` (Eq. 14),
             otherwise it uses the deepest chain only.
         reg_samples: at most this many vectors form the regulariser set ``W`` per call.
@@ -89,6 +92,7 @@ class LINN(nn.Module):
         cross_rank: int = 8,
         kappa: float = 1.0,
         negatives: int = 0,
+        negatives_from: str = "batch",
         sum_depths: bool = True,
         reg_samples: int = 256,
         beta_reg: float = 1.0,
@@ -98,9 +102,14 @@ class LINN(nn.Module):
         super().__init__()
         if depth < 0 or negatives < 0 or reg_samples < 1:
             raise ValueError("depth and negatives must be >= 0 and reg_samples >= 1")
+        if negatives_from not in ("batch", "trajectory"):
+            raise ValueError(
+                f"negatives_from must be 'batch' or 'trajectory', got {negatives_from!r}"
+            )
         self.feature_dim, self.action_dim, self.logic_dim = feature_dim, action_dim, logic_dim
         self.depth, self.cross_type, self.kappa = depth, cross, kappa
         self.negatives, self.sum_depths, self.reg_samples = negatives, sum_depths, reg_samples
+        self.negatives_from = negatives_from
         self.beta_reg, self.beta_l2 = beta_reg, beta_l2
         self.state_embedding = _mlp(feature_dim, embed_hidden, logic_dim)
         self.action_embedding = _mlp(feature_dim + action_dim, embed_hidden, logic_dim)
@@ -444,7 +453,8 @@ class LINN(nn.Module):
         per_entry = (1 - s_t) + torch.sigmoid(self.kappa * cos_f)
         loss_logic = layout.weighted_mean(per_entry, weights)
         negative_term = None
-        if negatives > 0 and v_next[..., 0].numel() >= 2:
+        pool = v_next.shape[-2] if self.negatives_from == "trajectory" else v_next[..., 0].numel()
+        if negatives > 0 and pool >= 2:
             wrong = self._mismatched(v_next, negatives)  # [negatives, ..., T-1, d]
             cos_neg = torch.cat(
                 [self._imply_cosines(*imply, wrong, units[:1]) for imply in implies], -2
@@ -465,8 +475,8 @@ class LINN(nn.Module):
         ``L_log^k = mean_t (1 - Sim(φ^k_t, T)) + Sim(φ^k_t, F)`` (Eq. 12, sign-corrected);
         ``loss_logic = sum_k L_log^k`` over ``k = 0..depth`` (or the deepest only); with
         ``negatives > 0`` a BCE term ``-log Sim(φ, T) - log(1 - Sim(φ_neg, T))`` (each class
-        averaged) on ``negatives`` mismatched next states per step (a random derangement of all
-        ``(batch, time)`` positions) is added, summed over the same depths. ``W`` is a stratified
+        averaged) on ``negatives`` mismatched next states per step (see :meth:`_mismatched`)
+        is added, summed over the same depths. ``W`` is a stratified
         subsample (``reg_samples`` in thirds) of the state embeddings ``v_t`` (next states
         included), the action embeddings ``m_t`` and the distinct chain conjunctions
         ``chain^k_t``, ``t >= k`` (for ``t < k`` the chain has stopped growing and repeats).
@@ -526,7 +536,19 @@ class LINN(nn.Module):
             return (x @ units.to(x.dtype).t()) / x.norm(dim=-1, keepdim=True).clamp_min(1e-8)
 
     def _mismatched(self, v_next: Tensor, negatives: int) -> Tensor:
-        """``negatives`` random derangements of the next states over all (batch, time) positions."""
+        """``negatives`` mismatched next states per step, ``[negatives, ..., T-1, d]``.
+
+        ``negatives_from="batch"``: random derangements over all (batch, time) positions.
+        ``"trajectory"``: step ``t`` takes the next state of step ``(t + k) mod (T-1)`` of its
+        own trajectory, ``k`` uniform in ``[1, T-2]`` per entry (``k = T-2`` is the current state
+        itself: "nothing moved").
+        """
+        if self.negatives_from == "trajectory":
+            steps = v_next.shape[-2]
+            shift = torch.randint(1, steps, (negatives, *v_next.shape[:-1]), device=v_next.device)
+            index = (torch.arange(steps, device=v_next.device) + shift) % steps
+            index = index.unsqueeze(-1).expand(*index.shape, self.logic_dim)
+            return v_next.expand(negatives, *v_next.shape).gather(-2, index)
         flat = v_next.reshape(-1, self.logic_dim)
         n = flat.shape[0]
         # p[i] -> p[i+1] is a single cycle, so no position keeps its own next state
@@ -605,7 +627,8 @@ class LINN(nn.Module):
         return (
             f"feature_dim={self.feature_dim}, action_dim={self.action_dim}, d={self.logic_dim}, "
             f"depth={self.depth}, cross={self.cross_type!r}, kappa={self.kappa}, "
-            f"negatives={self.negatives}, sum_depths={self.sum_depths}"
+            f"negatives={self.negatives}, negatives_from={self.negatives_from!r}, "
+            f"sum_depths={self.sum_depths}"
         )
 
 
