@@ -16,8 +16,9 @@ is the posterior at ``o_{t+1}``, and ``action[t + 1]`` is the action taken from 
   actions. It does not use LINN, so it compares any two world models.
 - :func:`regulariser_satisfaction` and :func:`global_chain_diagnostic`: how well LINN's operators
   obey the logic laws r1–r14 and the global chain (Eq. 11) on held-out posterior features.
-- :func:`logic_discrimination`: whether LINN tells a true next state from a mismatched one (the
-  AUC of their consistencies); 0.5 means it has collapsed to ``IMPLY ≡ T``.
+- :func:`logic_discrimination`: whether LINN tells a true next state from a mismatched one
+  (another trajectory's, or an earlier one of the same trajectory; the AUC of their
+  consistencies); 0.5 means it has collapsed to ``IMPLY ≡ T``.
 - :func:`logic_heatmap`: the data of the paper's Figure 3 (:meth:`LINN.interpret`).
 """
 
