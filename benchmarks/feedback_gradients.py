@@ -15,6 +15,9 @@ like ``algo=dreamer``.
 LINN runs in training mode (random AND / OR input swap), as ``DMWMLoss`` uses it in the
 training script; ``--linn-mode eval`` keeps the operators' input order, which is how runs made
 before commit 8710f07 trained it (TorchRL's ``TransformedEnv`` had put it in eval mode).
+``--retrain-linn SETTING`` swaps the run's LINN for a fresh one trained on the run's posterior
+features with a setting of ``benchmarks/linn_on_replay.py`` (e.g. ``"adam 1e-3, neg 4, κ 5"``):
+how hard would a LINN with another setting pull on the same System 1?
 
     python benchmarks/feedback_gradients.py runs/ci100/cartpole-swingup_dmwm_ac_s2 --slices 16
 """
@@ -33,7 +36,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from benchmarks.linn_on_replay import replay_slices  # noqa: E402
+from benchmarks.linn_on_replay import (  # noqa: E402
+    SETTINGS,
+    posterior_slices,
+    replay_slices,
+    train_linn,
+)
 from torchrl_dmwm import DMWMLoss  # noqa: E402
 
 #: System 1's own loss terms (``DMWMLoss``; the continuation term only with that head)
@@ -122,12 +130,30 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--linn-mode", choices=("train", "eval"), default="train", help="LINN's module mode"
     )
+    parser.add_argument(
+        "--retrain-linn",
+        choices=list(SETTINGS),
+        default=None,
+        metavar="SETTING",
+        help="measure with a fresh LINN trained with this linn_on_replay.py setting",
+    )
+    parser.add_argument("--retrain-steps", type=int, default=500, help="its LINN updates")
+    parser.add_argument("--retrain-slices", type=int, default=512, help="its training slices")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     for run in args.runs:
         config = OmegaConf.load(run / "config.yaml")
         length = args.length or config.batch_length
         agent, batch = replay_slices(run, args.slices, length, args.seed)
+        linn_name = "the run's LINN"
+        if args.retrain_linn is not None:
+            # other slices than the measured batch (another seed), as in linn_on_replay.py
+            _, features, actions = posterior_slices(run, args.retrain_slices, length, args.seed + 1)
+            setting = SETTINGS[args.retrain_linn]
+            agent.linn = train_linn(
+                agent, features, actions, setting, args.retrain_steps, args.slices, args.seed
+            )
+            linn_name = f"a LINN retrained with {args.retrain_linn!r}"
         agent.linn.train(args.linn_mode == "train")
         starts = args.starts if args.starts is not None else config.feedback.imagination_starts
         torch.manual_seed(args.seed)
@@ -137,7 +163,7 @@ def main(argv: list[str] | None = None) -> None:
             "loss_feedback_posterior": config.feedback.posterior if dmwm else 0.0,
             "loss_feedback_imagination": config.feedback.imagination if dmwm else 0.0,
         }
-        print(f"LINN in {args.linn_mode} mode")
+        print(f"{linn_name} in {args.linn_mode} mode")
         print(format_rows(run, weights, stats), end="\n\n")
 
 

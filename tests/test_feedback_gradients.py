@@ -5,6 +5,7 @@ import torch
 from omegaconf import OmegaConf
 
 from benchmarks.feedback_gradients import S1_TERMS, feedback_loss, gradient_norms
+from benchmarks.linn_on_replay import SETTINGS, train_linn
 from tests.test_loss import make_batch
 from torchrl_dmwm import DMWMAgent
 
@@ -54,3 +55,22 @@ def test_norms_are_those_of_each_terms_own_backward(agent):
 def test_no_gradient_is_kept_on_the_parameters(agent):
     gradient_norms(feedback_loss(agent, CONFIG, starts=2), make_batch(batch=4, steps=6))
     assert all(p.grad is None for p in agent.parameters())
+
+
+def test_a_retrained_linn_has_the_settings_and_learns(agent):
+    # --retrain-linn: a fresh LINN of the run's sizes, with the setting's κ and negatives
+    torch.manual_seed(0)
+    features = torch.randn(8, 5, agent.world_model.feature_dim)
+    actions = torch.rand(8, 4, 2) * 2 - 1
+    setting = {**SETTINGS["adam 1e-3, neg 4 traj"], "kappa": 5.0}
+
+    def logic_loss(linn):
+        torch.manual_seed(2)
+        with torch.no_grad():
+            return linn.eval().loss(features, actions)["loss_logic"].item()
+
+    fresh = train_linn(agent, features, actions, setting, steps=0, batch=4, seed=0)
+    trained = train_linn(agent, features, actions, setting, steps=30, batch=4, seed=0)
+    assert (trained.kappa, trained.negatives, trained.negatives_from) == (5.0, 4, "trajectory")
+    assert (trained.logic_dim, trained.depth) == (agent.linn.logic_dim, agent.linn.depth)
+    assert logic_loss(trained) < logic_loss(fresh)
