@@ -310,6 +310,12 @@ def test_trajectory_negatives_come_from_the_own_trajectory_at_another_step():
         make_linn(negatives_from="episode")
 
 
+@pytest.mark.parametrize("kappa", [0.0, -1.0, float("nan"), float("inf")])
+def test_kappa_must_be_positive_and_finite(kappa):
+    with pytest.raises(ValueError, match="kappa must be a finite number > 0"):
+        make_linn(kappa=kappa)
+
+
 @pytest.mark.parametrize("negatives_from", ["batch", "trajectory"])
 def test_negatives_from_either_source_train_the_logic_loss(negatives_from):
     linn = make_linn(negatives=2, negatives_from=negatives_from)

@@ -13,6 +13,7 @@ Dtypes: under ``torch.autocast("cpu", torch.bfloat16)`` logic vectors are bf16, 
 from __future__ import annotations
 
 import contextlib
+import math
 from typing import NamedTuple
 
 import torch
@@ -49,7 +50,7 @@ class LINN(nn.Module):
             depth 30: lowrank about 1.0-1.05x ``"none"``, bilinear about 7x lowrank (its chain
             fold pays d³ per vector).
         cross_rank: rank of the ``"lowrank"`` cross term.
-        kappa: sharpness of ``Sim`` (scores in ``[sigmoid(-kappa), sigmoid(kappa)]``).
+        kappa: sharpness of ``Sim`` (scores in ``[sigmoid(-kappa), sigmoid(kappa)]``), > 0.
         negatives: number of mismatched next states per step that must be implied false (BCE as
             in Shi et al. 2020); ``0`` is the paper's setting.
         negatives_from: where a mismatched next state comes from: ``"batch"`` (default) any
@@ -106,6 +107,8 @@ class LINN(nn.Module):
             raise ValueError(
                 f"negatives_from must be 'batch' or 'trajectory', got {negatives_from!r}"
             )
+        if not math.isfinite(kappa) or kappa <= 0:
+            raise ValueError(f"kappa must be a finite number > 0, got {kappa}")
         self.feature_dim, self.action_dim, self.logic_dim = feature_dim, action_dim, logic_dim
         self.depth, self.cross_type, self.kappa = depth, cross, kappa
         self.negatives, self.sum_depths, self.reg_samples = negatives, sum_depths, reg_samples
