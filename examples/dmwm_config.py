@@ -42,6 +42,7 @@ class LinnConfig:
     depth: int = 30  # reasoning depth alpha
     cross: str = "lowrank"  # AND/OR cross term: lowrank | bilinear | none
     kappa: float = 1.0  # Sim sharpness
+    input_swap: bool = True  # AND / OR inputs swapped at random in training (the paper's)
     # Not the paper's (SGD 1e-2, no negatives): with those LINN collapses to IMPLY = T and
     # tells true from mismatched next states at chance (benchmarks/linn_on_replay.py: AUC 0.48
     # after 500 steps on a run's posterior features; Adam 1e-3 + 4 negatives: 0.94).

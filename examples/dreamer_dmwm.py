@@ -152,6 +152,7 @@ def build_agent(cfg: DictConfig, env) -> DMWMAgent:
             depth=cfg.linn.depth,
             cross=cfg.linn.cross,
             kappa=cfg.linn.kappa,
+            input_swap=cfg.linn.input_swap,
             negatives=cfg.linn.negatives,
             negatives_from=cfg.linn.negatives_from,
             seed=cfg.seed,

@@ -350,6 +350,25 @@ def test_episode_length_of_a_gym_task_counts_agent_steps(script):
     assert script.episode_length(env, 3) == 67
 
 
+def test_linn_entries_reach_the_agent(script):
+    pytest.importorskip("gymnasium")
+    from dmwm_config import register_configs
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_dmwm import make_env
+
+    register_configs()
+    env = make_env("gym:Pendulum-v1")
+    overrides = ["linn.kappa=5", "linn.input_swap=false", "linn.negatives_from=trajectory"]
+    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
+        default, changed = compose("config"), compose("config", overrides=overrides)
+    linn = script.build_agent(changed, env).linn
+    assert (linn.kappa, linn.negatives_from) == (5.0, "trajectory")
+    assert linn.and_op.deterministic and linn.or_op.deterministic
+    linn = script.build_agent(default, env).linn
+    assert (linn.kappa, linn.negatives_from, linn.and_op.deterministic) == (1.0, "batch", False)
+
+
 @pytest.mark.parametrize(
     "bad, message",
     [

@@ -104,6 +104,24 @@ def test_random_swap_in_training_only():
     assert not linn.and_op.deterministic
 
 
+def test_input_swap_off_keeps_the_order_in_training():
+    # input_swap=False: AND / OR in training mode compute what eval mode does, and the training
+    # loss is the same on every call (with the swap it is not: test_random_swap_in_training_only).
+    linn = make_linn(cross="lowrank", input_swap=False).eval()
+    x, y = torch.randn(200, D), torch.randn(200, D)
+    x_and_y, x_or_y = linn.logic_and(x, y), linn.logic_or(x, y)
+    linn.train()
+    torch.testing.assert_close(linn.logic_and(x, y), x_and_y)
+    torch.testing.assert_close(linn.logic_or(x, y), x_or_y)
+    features, actions = torch.randn(4, 6, F_DIM), torch.rand(4, 5, A_DIM)
+    torch.testing.assert_close(
+        linn.loss(features, actions)["loss_logic"], linn.loss(features, actions)["loss_logic"]
+    )
+    with linn.deterministic_order():
+        pass
+    assert linn.and_op.deterministic and linn.or_op.deterministic
+
+
 @pytest.mark.parametrize("cross", CROSSES)
 @pytest.mark.parametrize(
     ("x_shape", "y_shape", "index"),

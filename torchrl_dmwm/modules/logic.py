@@ -51,6 +51,9 @@ class LINN(nn.Module):
             fold pays d³ per vector).
         cross_rank: rank of the ``"lowrank"`` cross term.
         kappa: sharpness of ``Sim`` (scores in ``[sigmoid(-kappa), sigmoid(kappa)]``), > 0.
+        input_swap: if ``True`` (the paper's) AND / OR swap their inputs at random per sample
+            in training mode (order independence, DESIGN §2); ``False`` keeps the order in
+            every mode, as the project's runs before commit 8710f07 trained LINN.
         negatives: number of mismatched next states per step that must be implied false (BCE as
             in Shi et al. 2020); ``0`` is the paper's setting.
         negatives_from: where a mismatched next state comes from: ``"batch"`` (default) any
@@ -92,6 +95,7 @@ class LINN(nn.Module):
         cross: str = "lowrank",
         cross_rank: int = 8,
         kappa: float = 1.0,
+        input_swap: bool = True,
         negatives: int = 0,
         negatives_from: str = "batch",
         sum_depths: bool = True,
@@ -119,6 +123,7 @@ class LINN(nn.Module):
         self.not_op = NotOperator(logic_dim, op_hidden)
         self.and_op = BinaryOperator(logic_dim, op_hidden, cross, cross_rank)
         self.or_op = BinaryOperator(logic_dim, op_hidden, cross, cross_rank)
+        self.and_op.deterministic = self.or_op.deterministic = not input_swap
         true = torch.randn(logic_dim, generator=torch.Generator().manual_seed(seed))
         self.register_buffer("true_vector", true / true.norm())
 
