@@ -1,0 +1,64 @@
+"""benchmarks/compare_code_trees.py replays the training script's update and acting per tree."""
+
+import copy
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks.compare_code_trees import (
+    acting_table,
+    make_batches,
+    run_acting,
+    run_updates,
+    update_table,
+)
+from tests.test_example import SCRIPT, TINY
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A finished tiny run of the training script (checkpoint and replay) and two batches."""
+    tmp = tmp_path_factory.mktemp("compare")
+    run_dir = tmp / "run"
+    args = [sys.executable, str(SCRIPT), f"hydra.run.dir={run_dir}", *TINY]
+    subprocess.run(args, cwd=tmp, check=True, capture_output=True, timeout=240)
+    checkpoint = run_dir / "checkpoints" / "last.pt"
+    make_batches(ROOT, checkpoint, run_dir, 2, tmp / "batches.pt")
+    return checkpoint, tmp / "batches.pt"
+
+
+def test_the_same_tree_twice_gives_the_same_updates_and_actions(tiny_run):
+    checkpoint, batches = tiny_run
+    first = run_updates(ROOT, checkpoint, batches, deterministic=False)
+    second = run_updates(ROOT, checkpoint, batches, deterministic=False)
+    assert len(first["records"]) == 2
+    assert {"loss_model_reco", "loss_logic", "loss_actor", "grad_value"} <= set(first["records"][0])
+    assert first == second
+    table = update_table([Path("a"), Path("b")], [first, second])
+    assert "largest relative difference over every logged term: 0.0e+00" in table
+    acting = run_acting(ROOT, checkpoint, env_seed=3)
+    assert acting == run_acting(ROOT, checkpoint, env_seed=3)
+    assert "largest action difference 0, first step that differs: None" in acting_table(
+        [Path("a"), Path("b")], [acting, acting]
+    )
+
+
+def test_differences_are_found_and_measured(tiny_run):
+    checkpoint, batches = tiny_run
+    swapped = run_updates(ROOT, checkpoint, batches, deterministic=False)
+    kept = run_updates(ROOT, checkpoint, batches, deterministic=True)
+    # the random AND / OR swap changes LINN's loss, and through its step the next update
+    assert swapped["records"][0]["loss_logic"] != kept["records"][0]["loss_logic"]
+    table = update_table([Path("a"), Path("b")], [swapped, kept])
+    assert "largest relative difference over every logged term: 0.0e+00" not in table
+    # one action moved by 0.25 at step 2: that step and size are reported
+    acting = run_acting(ROOT, checkpoint, env_seed=3)
+    moved = copy.deepcopy(acting)
+    moved["deterministic"]["actions"][2][0] += 0.25
+    lines = acting_table([Path("a"), Path("b")], [acting, moved]).splitlines()
+    assert "first step that differs: None" in lines[0]
+    assert "largest action difference 0.25, first step that differs: 2" in lines[1]
