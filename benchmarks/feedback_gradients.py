@@ -14,7 +14,7 @@ like ``algo=dreamer``.
 
 LINN runs in training mode (random AND / OR input swap), as ``DMWMLoss`` uses it in the
 training script; ``--linn-mode eval`` keeps the operators' input order, which is how runs made
-before commit 8710f07 trained it (TorchRL's ``TransformedEnv`` had put it in eval mode).
+from commit 5a1ef00 to 8710f07 trained it (TorchRL's ``TransformedEnv`` had put it in eval mode).
 ``--retrain-linn SETTING`` swaps the run's LINN for a fresh one trained on the run's posterior
 features with a setting of ``benchmarks/linn_on_replay.py`` (e.g. ``"adam 1e-3, neg 4, κ 5"``):
 how hard would a LINN with another setting pull on the same System 1?

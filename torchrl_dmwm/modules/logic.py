@@ -53,7 +53,7 @@ class LINN(nn.Module):
         kappa: sharpness of ``Sim`` (scores in ``[sigmoid(-kappa), sigmoid(kappa)]``), > 0.
         input_swap: if ``True`` (the paper's) AND / OR swap their inputs at random per sample
             in training mode (order independence, DESIGN §2); ``False`` keeps the order in
-            every mode, as the project's runs before commit 8710f07 trained LINN.
+            every mode, as the training script trained LINN from commit 5a1ef00 to 8710f07.
         negatives: number of mismatched next states per step that must be implied false (BCE as
             in Shi et al. 2020); ``0`` is the paper's setting.
         negatives_from: where a mismatched next state comes from: ``"batch"`` (default) any
