@@ -33,7 +33,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-#: per-depth and per-rule LINN terms: many, and follow the ones printed
+#: LINN's per-rule and per-depth terms: compared, not printed (the summed ones are)
 HIDDEN_PREFIXES = ("logic_r", "logic_depth_")
 
 
@@ -70,24 +70,20 @@ def make_batches(tree: Path, checkpoint: Path, run_dir: Path, count: int, out: P
     script, schema = _tree_script(tree)
     state = torch.load(checkpoint, map_location="cpu", weights_only=False)
     cfg = OmegaConf.merge(OmegaConf.structured(schema), state["config"])
+    length = cfg.batch_length
     with tempfile.TemporaryDirectory() as scratch:
         replay = script.build_replay_buffer(cfg, Path(scratch))
         replay.loads(run_dir / "replay")
-        data = replay.storage[: state["counters"]["replay_transitions"]]
+        data = replay.storage[: state["counters"]["replay_transitions"]].clone()
+    # one collector stores whole episodes in order: a slice whose ends share an id is inside one
     ids = data["collector", "traj_ids"]
-    starts = [
-        int(i)
-        for i in range(len(ids) - cfg.batch_length + 1)
-        if ids[i] == ids[i + cfg.batch_length - 1]
-    ]
+    starts = torch.nonzero(ids[: len(ids) - length + 1] == ids[length - 1 :]).squeeze(-1)
     generator = torch.Generator().manual_seed(0)
     batches = []
     for _ in range(count):
-        picks = torch.tensor(starts)[
-            torch.randint(len(starts), (cfg.batch_size,), generator=generator)
-        ]
-        index = (picks[:, None] + torch.arange(cfg.batch_length)).reshape(-1)
-        batches.append(data[index].reshape(cfg.batch_size, cfg.batch_length).clone())
+        picks = starts[torch.randint(len(starts), (cfg.batch_size,), generator=generator)]
+        index = (picks[:, None] + torch.arange(length)).reshape(-1)
+        batches.append(data[index].reshape(cfg.batch_size, length))
     torch.save(batches, out)
 
 

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from benchmarks.compare_code_trees import (
     acting_table,
@@ -29,6 +30,15 @@ def tiny_run(tmp_path_factory):
     checkpoint = run_dir / "checkpoints" / "last.pt"
     make_batches(ROOT, checkpoint, run_dir, 2, tmp / "batches.pt")
     return checkpoint, tmp / "batches.pt"
+
+
+def test_batches_are_slices_of_one_episode_each(tiny_run):
+    _, batches = tiny_run
+    for batch in torch.load(batches, weights_only=False):
+        assert batch.shape == (2, 8)  # TINY's batch_size, batch_length
+        ids = batch["collector", "traj_ids"]
+        assert (ids == ids[:, :1]).all()
+        assert not batch["next", "done"][:, :-1].any()  # no episode ends inside a slice
 
 
 def test_the_same_tree_twice_gives_the_same_updates_and_actions(tiny_run):
