@@ -9,18 +9,25 @@ over the agent steps, read from the observation after each step (``[x, cos θ, s
 and the action taken. A factor far below 1 is what a better policy would have to fix: a mean
 ``small_control`` of 0.8 caps the return at 800, whatever the pole does.
 
+``--collected N`` reads the run's own training episodes from the ``N``-th on instead (its replay:
+the exploration policy's episodes, noise and all), which is what the world model learnt from.
+
     python benchmarks/cartpole_reward_terms.py runs/learning/cartpole-balance_dreamer_s0
+    python benchmarks/cartpole_reward_terms.py runs/swap/cartpole-balance_dmwm_ac_s2 --collected 25
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import tempfile
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 from dm_control.utils.rewards import tolerance  # noqa: E402
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
 
 from torchrl_dmwm.evaluation.episodes import episode_returns  # noqa: E402
 from torchrl_dmwm.evaluation.runs import (  # noqa: E402
@@ -45,35 +52,93 @@ def reward_factors(observation: torch.Tensor, action: torch.Tensor) -> dict[str,
     return {name: torch.as_tensor(value) for name, value in factors.items()}
 
 
-def analyse(run_dir: str, episodes: int) -> dict:
-    """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means."""
+def _checkpoint(run_dir: str) -> dict:
+    """The run's last checkpoint; a ValueError unless it is a state cartpole run."""
     checkpoint = torch.load(f"{run_dir}/{CHECKPOINT_FILE}", map_location="cpu", weights_only=False)
     env_info = checkpoint["env"]
     if not env_info["name"].startswith("cartpole-") or env_info.get("from_pixels"):
         raise ValueError(f"{run_dir}: needs a state cartpole run, got {env_info['name']}.")
-    seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
-    _, played = play_checkpoint(checkpoint, episodes, seed)
-    mask = played.get("mask")
-    factors = reward_factors(played.get(("next", "observation")), played.get("action"))
-    row = {"return": episode_returns(played).mean().item()}
+    return checkpoint
+
+
+def _means(observation, action, reward, mask) -> dict:
+    """Mean return per episode and mean factors over the valid steps of ``[E, T]`` episodes."""
+    factors = reward_factors(observation, action)
+    row = {"return": (reward[..., 0] * mask).sum(-1).mean().item()}
     for name in FACTORS:
         row[name] = factors[name][mask].mean().item()
-    action = played.get("action")[..., 0][mask]
-    row["|u| > 0.9"] = (action.abs() > 0.9).double().mean().item()
+    row["|u| > 0.9"] = (action[..., 0][mask].abs() > 0.9).double().mean().item()
     row["upright > 0.95"] = (factors["upright"][mask] > 0.95).double().mean().item()
     return row
+
+
+def analyse(run_dir: str, episodes: int) -> dict:
+    """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means."""
+    checkpoint = _checkpoint(run_dir)
+    seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
+    _, played = play_checkpoint(checkpoint, episodes, seed)
+    row = _means(
+        played.get(("next", "observation")),
+        played.get("action"),
+        played.get(("next", "reward")),
+        played.get("mask"),
+    )
+    row["return"] = episode_returns(played).mean().item()
+    return row
+
+
+def analyse_collected(run_dir: str, first_episode: int) -> dict:
+    """The same means over the run's stored training episodes from ``first_episode`` on.
+
+    The replay files are read into a scratch copy: the run's own stay untouched.
+    """
+    checkpoint = _checkpoint(run_dir)
+    capacity = int(checkpoint["config"]["replay_size"])  # loads() needs the run's capacity
+    with tempfile.TemporaryDirectory() as scratch:
+        buffer = TensorDictReplayBuffer(
+            storage=LazyMemmapStorage(capacity, scratch_dir=scratch),
+            sampler=SliceSampler(slice_len=2, end_key=("next", "done")),
+        )
+        buffer.loads(Path(run_dir) / "replay")
+        data = buffer.storage[: checkpoint["counters"]["replay_transitions"]].clone()
+    ids = data.get(("collector", "traj_ids"))
+    kept = ids.unique()[first_episode:]  # a single collector numbers its episodes in order
+    if not len(kept):
+        raise ValueError(f"{run_dir}: no stored episode from episode {first_episode} on.")
+    length = max(int((ids == i).sum()) for i in kept)
+    mask = torch.zeros(len(kept), length, dtype=torch.bool)
+    episodes = data[0].expand(len(kept), length).clone().zero_()
+    for row, episode in enumerate(kept):
+        steps = data[ids == episode]
+        episodes[row, : len(steps)] = steps
+        mask[row, : len(steps)] = True
+    return _means(
+        episodes.get(("next", "observation")),
+        episodes.get("action"),
+        episodes.get(("next", "reward")),
+        mask,
+    )
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run directories with checkpoints/last.pt")
     parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument(
+        "--collected",
+        type=int,
+        metavar="N",
+        help="the run's stored training episodes from the N-th on, not held-out ones",
+    )
     args = parser.parse_args(argv)
     columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95")
     print("| run | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for run_dir in args.runs:
-        row = analyse(run_dir, args.episodes)
+        if args.collected is None:
+            row = analyse(run_dir, args.episodes)
+        else:
+            row = analyse_collected(run_dir, args.collected)
         cells = [f"{row['return']:.1f}", *(f"{row[c]:.3f}" for c in columns[1:])]
         print(f"| {run_dir} | " + " | ".join(cells) + " |")
 
