@@ -101,17 +101,21 @@ def analyse_collected(run_dir: str, first_episode: int) -> dict:
         )
         buffer.loads(Path(run_dir) / "replay")
         data = buffer.storage[: checkpoint["counters"]["replay_transitions"]].clone()
-    ids = data.get(("collector", "traj_ids"))
-    kept = ids.unique()[first_episode:]  # a single collector numbers its episodes in order
-    if not len(kept):
+    # episodes in storage order: one starts after a done, or where the trajectory id changes
+    # (a resumed run's collector of an earlier version numbered its episodes from 0 again)
+    ids, done = data.get(("collector", "traj_ids")), data.get(("next", "done")).reshape(-1)
+    starts = torch.ones(len(ids), dtype=torch.bool)
+    starts[1:] = done[:-1] | (ids[1:] != ids[:-1])
+    bounds = torch.nonzero(starts).squeeze(-1).tolist() + [len(ids)]
+    kept = list(zip(bounds[:-1], bounds[1:], strict=True))[first_episode:]
+    if not kept:
         raise ValueError(f"{run_dir}: no stored episode from episode {first_episode} on.")
-    length = max(int((ids == i).sum()) for i in kept)
+    length = max(end - start for start, end in kept)
     mask = torch.zeros(len(kept), length, dtype=torch.bool)
     episodes = data[0].expand(len(kept), length).clone().zero_()
-    for row, episode in enumerate(kept):
-        steps = data[ids == episode]
-        episodes[row, : len(steps)] = steps
-        mask[row, : len(steps)] = True
+    for row, (start, end) in enumerate(kept):
+        episodes[row, : end - start] = data[start:end]
+        mask[row, : end - start] = True
     return _means(
         episodes.get(("next", "observation")),
         episodes.get("action"),
