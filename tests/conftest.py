@@ -25,3 +25,21 @@ def _restore_rng_state():
     torch.set_rng_state(torch_state)
     np.random.set_state(np_state)
     random.setstate(py_state)
+
+
+@pytest.fixture(scope="session")
+def tiny_run_dir(tmp_path_factory):
+    """A finished tiny run of the training script (state cartpole-swingup, dmwm_ac): its dir.
+
+    For tests that read a run (checkpoint, replay, logs) without changing it.
+    """
+    import subprocess
+    import sys
+
+    from tests.test_example import SCRIPT, TINY
+
+    tmp = tmp_path_factory.mktemp("tiny_run")
+    run_dir = tmp / "run"
+    args = [sys.executable, str(SCRIPT), f"hydra.run.dir={run_dir}", *TINY]
+    subprocess.run(args, cwd=tmp, check=True, capture_output=True, timeout=240)
+    return run_dir

@@ -1,22 +1,8 @@
 """benchmarks/cartpole_reward_terms.py: DMC's cartpole reward factors of a run's episodes."""
 
-import subprocess
-import sys
-
 import pytest
 
 from benchmarks.cartpole_reward_terms import FACTORS, analyse_collected
-from tests.test_example import SCRIPT, TINY
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A finished tiny state cartpole-swingup run of the training script."""
-    tmp = tmp_path_factory.mktemp("reward_terms")
-    run_dir = tmp / "run"
-    args = [sys.executable, str(SCRIPT), f"hydra.run.dir={run_dir}", *TINY]
-    subprocess.run(args, cwd=tmp, check=True, capture_output=True, timeout=240)
-    return run_dir
 
 
 def logged_returns(run_dir):
@@ -24,16 +10,16 @@ def logged_returns(run_dir):
     return [float(line.split(",")[-1]) for line in lines]
 
 
-def test_collected_episodes_are_the_ones_the_run_logged(tiny_run):
-    returns = logged_returns(tiny_run)
+def test_collected_episodes_are_the_ones_the_run_logged(tiny_run_dir):
+    returns = logged_returns(tiny_run_dir)
     assert len(returns) >= 2
     for first in (0, 1):
-        row = analyse_collected(str(tiny_run), first)
+        row = analyse_collected(str(tiny_run_dir), first)
         kept = returns[first:]
         assert row["return"] == pytest.approx(sum(kept) / len(kept), rel=1e-5)
         assert all(0.0 <= row[name] <= 1.0 for name in (*FACTORS, "|u| > 0.9", "upright > 0.95"))
 
 
-def test_collected_from_past_the_last_episode_is_refused(tiny_run):
+def test_collected_from_past_the_last_episode_is_refused(tiny_run_dir):
     with pytest.raises(ValueError, match="no stored episode from episode 99 on"):
-        analyse_collected(str(tiny_run), 99)
+        analyse_collected(str(tiny_run_dir), 99)

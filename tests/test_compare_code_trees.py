@@ -1,8 +1,6 @@
 """benchmarks/compare_code_trees.py replays the training script's update and acting per tree."""
 
 import copy
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,21 +13,17 @@ from benchmarks.compare_code_trees import (
     run_updates,
     update_table,
 )
-from tests.test_example import SCRIPT, TINY
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A finished tiny run of the training script (checkpoint and replay) and two batches."""
-    tmp = tmp_path_factory.mktemp("compare")
-    run_dir = tmp / "run"
-    args = [sys.executable, str(SCRIPT), f"hydra.run.dir={run_dir}", *TINY]
-    subprocess.run(args, cwd=tmp, check=True, capture_output=True, timeout=240)
-    checkpoint = run_dir / "checkpoints" / "last.pt"
-    make_batches(ROOT, checkpoint, run_dir, 2, tmp / "batches.pt")
-    return checkpoint, tmp / "batches.pt"
+def tiny_run(tiny_run_dir, tmp_path_factory):
+    """The tiny run's checkpoint and two batches of its slices."""
+    checkpoint = tiny_run_dir / "checkpoints" / "last.pt"
+    batches = tmp_path_factory.mktemp("compare") / "batches.pt"
+    make_batches(ROOT, checkpoint, tiny_run_dir, 2, batches)
+    return checkpoint, batches
 
 
 def test_batches_are_slices_of_one_episode_each(tiny_run):
