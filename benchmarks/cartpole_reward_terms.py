@@ -61,12 +61,10 @@ def _checkpoint(run_dir: str) -> dict:
     return checkpoint
 
 
-def _means(observation, action, reward, mask) -> dict:
-    """Mean return per episode and mean factors over the valid steps of ``[E, T]`` episodes."""
+def _factor_means(observation: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> dict:
+    """Mean of every factor, ``|u| > 0.9`` and ``upright > 0.95`` over the steps in ``mask``."""
     factors = reward_factors(observation, action)
-    row = {"return": (reward[..., 0] * mask).sum(-1).mean().item()}
-    for name in FACTORS:
-        row[name] = factors[name][mask].mean().item()
+    row = {name: factors[name][mask].mean().item() for name in FACTORS}
     row["|u| > 0.9"] = (action[..., 0][mask].abs() > 0.9).double().mean().item()
     row["upright > 0.95"] = (factors["upright"][mask] > 0.95).double().mean().item()
     return row
@@ -77,13 +75,10 @@ def analyse(run_dir: str, episodes: int) -> dict:
     checkpoint = _checkpoint(run_dir)
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
     _, played = play_checkpoint(checkpoint, episodes, seed)
-    row = _means(
-        played.get(("next", "observation")),
-        played.get("action"),
-        played.get(("next", "reward")),
-        played.get("mask"),
+    row = {"return": episode_returns(played).mean().item()}
+    row.update(
+        _factor_means(played.get(("next", "observation")), played.get("action"), played["mask"])
     )
-    row["return"] = episode_returns(played).mean().item()
     return row
 
 
@@ -106,22 +101,14 @@ def analyse_collected(run_dir: str, first_episode: int) -> dict:
     ids, done = data.get(("collector", "traj_ids")), data.get(("next", "done")).reshape(-1)
     starts = torch.ones(len(ids), dtype=torch.bool)
     starts[1:] = done[:-1] | (ids[1:] != ids[:-1])
-    bounds = torch.nonzero(starts).squeeze(-1).tolist() + [len(ids)]
-    kept = list(zip(bounds[:-1], bounds[1:], strict=True))[first_episode:]
-    if not kept:
+    first_steps = torch.nonzero(starts).squeeze(-1)
+    if first_episode >= len(first_steps):
         raise ValueError(f"{run_dir}: no stored episode from episode {first_episode} on.")
-    length = max(end - start for start, end in kept)
-    mask = torch.zeros(len(kept), length, dtype=torch.bool)
-    episodes = data[0].expand(len(kept), length).clone().zero_()
-    for row, (start, end) in enumerate(kept):
-        episodes[row, : end - start] = data[start:end]
-        mask[row, : end - start] = True
-    return _means(
-        episodes.get(("next", "observation")),
-        episodes.get("action"),
-        episodes.get(("next", "reward")),
-        mask,
-    )
+    steps = data[int(first_steps[first_episode]) :]  # the kept episodes, end to end
+    row = {"return": steps["next", "reward"].sum().item() / (len(first_steps) - first_episode)}
+    mask = torch.ones(len(steps), dtype=torch.bool)
+    row.update(_factor_means(steps["next", "observation"], steps["action"], mask))
+    return row
 
 
 def main(argv: list[str] | None = None) -> None:
