@@ -11,9 +11,13 @@ and the action taken. A factor far below 1 is what a better policy would have to
 
 ``--collected N`` reads the run's own training episodes from the ``N``-th on instead (its replay:
 the exploration policy's episodes, noise and all), which is what the world model learnt from.
+``--exploration-noise S`` plays the held-out episodes with the final checkpoint's exploration
+policy instead (posterior and actor samples, Gaussian noise of std ``S``; torch seeded with the
+held-out seed): what that policy would collect at that noise.
 
     python benchmarks/cartpole_reward_terms.py runs/learning/cartpole-balance_dreamer_s0
     python benchmarks/cartpole_reward_terms.py runs/swap/cartpole-balance_dmwm_ac_s2 --collected 25
+    python benchmarks/cartpole_reward_terms.py RUN_DIR --episodes 10 --exploration-noise 0.3
 """
 
 from __future__ import annotations
@@ -70,11 +74,15 @@ def _factor_means(observation: torch.Tensor, action: torch.Tensor, mask: torch.T
     return row
 
 
-def analyse(run_dir: str, episodes: int) -> dict:
-    """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means."""
+def analyse(run_dir: str, episodes: int, exploration_noise: float | None = None) -> dict:
+    """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means.
+
+    Deterministic, or with ``exploration_noise`` the exploration policy at that noise.
+    """
     checkpoint = _checkpoint(run_dir)
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
-    _, played = play_checkpoint(checkpoint, episodes, seed)
+    torch.manual_seed(seed)  # the exploration policy's samples
+    _, played = play_checkpoint(checkpoint, episodes, seed, exploration_noise=exploration_noise)
     row = {"return": episode_returns(played).mean().item()}
     row.update(
         _factor_means(played.get(("next", "observation")), played.get("action"), played["mask"])
@@ -115,11 +123,18 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run directories with checkpoints/last.pt")
     parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument(
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument(
         "--collected",
         type=int,
         metavar="N",
         help="the run's stored training episodes from the N-th on, not held-out ones",
+    )
+    source.add_argument(
+        "--exploration-noise",
+        type=float,
+        metavar="S",
+        help="held-out episodes of the exploration policy with noise std S, not deterministic",
     )
     args = parser.parse_args(argv)
     columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95")
@@ -127,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     print("|---" * (len(columns) + 1) + "|")
     for run_dir in args.runs:
         if args.collected is None:
-            row = analyse(run_dir, args.episodes)
+            row = analyse(run_dir, args.episodes, args.exploration_noise)
         else:
             row = analyse_collected(run_dir, args.collected)
         cells = [f"{row['return']:.1f}", *(f"{row[c]:.3f}" for c in columns[1:])]

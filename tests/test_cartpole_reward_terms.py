@@ -2,7 +2,7 @@
 
 import pytest
 
-from benchmarks.cartpole_reward_terms import FACTORS, analyse_collected
+from benchmarks.cartpole_reward_terms import FACTORS, analyse, analyse_collected, main
 
 
 def logged_returns(run_dir):
@@ -23,3 +23,16 @@ def test_collected_episodes_are_the_ones_the_run_logged(tiny_run_dir):
 def test_collected_from_past_the_last_episode_is_refused(tiny_run_dir):
     with pytest.raises(ValueError, match="no stored episode from episode 99 on"):
         analyse_collected(str(tiny_run_dir), 99)
+
+
+def test_exploration_noise_plays_the_seeded_exploration_policy(tiny_run_dir):
+    deterministic = analyse(str(tiny_run_dir), 1)
+    sampled = analyse(str(tiny_run_dir), 1, exploration_noise=0.0)
+    assert sampled == analyse(str(tiny_run_dir), 1, exploration_noise=0.0)  # seeded
+    assert sampled["return"] != deterministic["return"]
+    assert analyse(str(tiny_run_dir), 1, exploration_noise=10.0)["|u| > 0.9"] > 0.8
+
+
+def test_collected_and_exploration_noise_are_exclusive(tiny_run_dir):
+    with pytest.raises(SystemExit):
+        main([str(tiny_run_dir), "--collected", "1", "--exploration-noise", "0.3"])

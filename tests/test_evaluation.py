@@ -423,6 +423,23 @@ class TestRuns:
         # the same env seed: the first observation is shared, the actions are the planner's
         assert torch.equal(by_planner["observation"][0, 0], by_actor["observation"][0, 0])
 
+    def test_play_checkpoint_with_exploration_noise_plays_the_exploration_policy(self, tmp_path):
+        run = make_run(tmp_path, "dmwm_ac", 0)
+        checkpoint = torch.load(run / "checkpoints" / "last.pt", weights_only=False)
+
+        def actions(noise):
+            torch.manual_seed(7)
+            _, episodes = play_checkpoint(checkpoint, 1, seed=3, exploration_noise=noise)
+            return episodes["action"][0]
+
+        deterministic = play_checkpoint(checkpoint, 1, seed=3)[1]["action"][0]
+        sampled, noisy = actions(0.0), actions(10.0)
+        assert torch.equal(sampled, actions(0.0))  # samples from torch's global generator
+        assert not torch.allclose(sampled, deterministic)
+        assert noisy.abs().max() <= 1  # projected onto the action spec
+        assert (noisy.abs() > 0.9).float().mean() > 0.8  # std 10: nearly always at a bound
+        assert (sampled.abs() > 0.9).float().mean() < (noisy.abs() > 0.9).float().mean()
+
     def test_a_dmwm_gd_run_is_evaluated_with_its_planner(self, tmp_path):
         tiny = {"horizon": 2, "candidates": 4, "iterations": 1, "value_bootstrap": False}
         config = {"planner": tiny, "actor_critic": {"gamma": 0.9}}

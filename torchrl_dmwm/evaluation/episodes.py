@@ -62,13 +62,16 @@ def collect_episodes(
     n_episodes: int,
     *,
     max_steps: int | None = None,
+    exploration: ExplorationType = ExplorationType.DETERMINISTIC,
 ) -> TensorDict:
-    """Run ``n_episodes`` deterministic episodes of ``policy`` in ``env``.
+    """Run ``n_episodes`` episodes of ``policy`` in ``env``, deterministic by default.
 
-    The policy acts under ``ExplorationType.DETERMINISTIC`` (for a :class:`DMWMPolicy`: posterior
-    mean, actor mean, no exploration noise) and without gradients. If ``env`` does not already
-    carry the recurrent ``"state"`` / ``"belief"`` entries, the policy's
-    ``make_tensordict_primer()`` is appended to a wrapper of ``env`` (``env`` itself is not
+    The policy acts under ``exploration``, by default ``ExplorationType.DETERMINISTIC`` (for a
+    :class:`DMWMPolicy`: posterior mean, actor mean, no exploration noise), and without
+    gradients; ``ExplorationType.RANDOM`` plays the exploration policy of training collection
+    (posterior and actor samples, the policy's noise), drawing from torch's global generator.
+    If ``env`` does not already carry the recurrent ``"state"`` / ``"belief"`` entries, the
+    policy's ``make_tensordict_primer()`` is appended to a wrapper of ``env`` (``env`` itself is not
     modified), so the latent state is reset at every episode start.
 
     Args:
@@ -80,6 +83,7 @@ def collect_episodes(
     Keyword Args:
         max_steps: cap on the agent steps of one episode; ``None`` lets the env end it (its
             time limit), with a safety cap of 10 000 steps.
+        exploration: the exploration type the policy acts under.
 
     Returns:
         A ``[E, T]`` TensorDict padded to the longest episode, with ``"mask"`` (see
@@ -104,7 +108,7 @@ def collect_episodes(
     if steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}.")
     episodes = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with set_exploration_type(exploration):
         for _ in range(n_episodes):
             episodes.append(env.rollout(steps, policy, break_when_any_done=True, auto_reset=True))
     return stack_episodes(episodes)

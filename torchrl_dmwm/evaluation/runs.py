@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from torchrl.envs.utils import ExplorationType
 
 from torchrl_dmwm.evaluation.episodes import collect_episodes, episode_returns
 from torchrl_dmwm.evaluation.metrics import (
@@ -194,11 +195,13 @@ def play_checkpoint(
     seed: int,
     *,
     acting: Callable[[DMWMAgent, EnvBase], torch.nn.Module] | None = None,
+    exploration_noise: float | None = None,
 ):
     """Rebuild a checkpoint's agent and env and play episodes with it.
 
-    The episodes are deterministic with the actor (posterior mean, actor mean, no noise); a
-    planner given as ``acting`` still draws its candidates from torch's global generator.
+    The episodes are deterministic with the actor (posterior mean, actor mean, no noise) unless
+    ``exploration_noise`` is given; a planner given as ``acting`` still draws its candidates from
+    torch's global generator.
 
     Args:
         checkpoint: a loaded ``checkpoints/last.pt`` of the training script.
@@ -209,6 +212,9 @@ def play_checkpoint(
         acting: ``acting(agent, env) -> module`` that picks the action from the posterior
             ``"state"`` / ``"belief"`` in place of the actor, e.g. a
             :class:`~torchrl_dmwm.GradMPCPlanner` over the agent's world model (DMWM-GD).
+        exploration_noise: play the exploration policy of training collection instead
+            (posterior and actor samples from torch's global generator, plus Gaussian noise of
+            this std; 0 keeps the samples alone).
 
     Returns:
         ``(agent, episodes)``: the :class:`DMWMAgent` in eval mode and the ``[E, T]`` episodes
@@ -222,8 +228,12 @@ def play_checkpoint(
     env = checkpoint_env(checkpoint, seed)
     try:
         picker = agent.actor if acting is None else acting(agent, env)
-        policy = make_policy(agent.world_model, picker, agent.action_spec, exploration_noise=0)
-        return agent, collect_episodes(env, policy, n_episodes)
+        if exploration_noise is None:
+            noise, exploration = 0.0, ExplorationType.DETERMINISTIC
+        else:
+            noise, exploration = exploration_noise, ExplorationType.RANDOM
+        policy = make_policy(agent.world_model, picker, agent.action_spec, exploration_noise=noise)
+        return agent, collect_episodes(env, policy, n_episodes, exploration=exploration)
     finally:
         env.close()
 
