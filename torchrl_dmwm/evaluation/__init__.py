@@ -1,6 +1,6 @@
 """Evaluation of trained DMWM / Dreamer agents: metrics, run evaluation, report and figures.
 
-- :func:`collect_episodes`: real episodes of a policy (deterministic by default), ``[E, T]`` with a mask.
+- :func:`collect_episodes`: real episodes of a policy, deterministic by default, ``[E, T]``.
 - :func:`consistency_by_horizon`: the paper's logical consistency of imagined rollouts (Table 2).
 - :func:`open_loop_error`: open-loop observation and reward error with the real actions.
 - :func:`regulariser_satisfaction`, :func:`global_chain_diagnostic`: LINN's logic laws.
