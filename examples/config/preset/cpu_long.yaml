@@ -1,8 +1,9 @@
 # @package _global_
 # The cpu preset with the paper's collect interval 100: 4600 gradient updates in 50k env steps
-# instead of 1380 (about 3x the run time). On state cartpole-balance, seeds 0 and 1, the final
-# policies scored 983.5 ± 2.5 (dmwm_ac) and 628.6 ± 56.6 (dreamer) over 10 held-out episodes;
-# final evals of 471.7 and 554.5 with the cpu preset (README "Results", docs/results/README.md).
+# instead of 1380 (about 3x the run time). On state cartpole-balance at 50k, dmwm_ac runs of this
+# algorithm ended between 581.5 and 987.2 (seeds 0-2, the spread between two runs of one seed
+# 273), dreamer at 577.6-693.3 (final evals); the cpu preset's final evals were 471.7 and 554.5 (README "Results",
+# docs/results/README.md).
 defaults:
   - cpu
 
