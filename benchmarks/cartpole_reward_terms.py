@@ -81,7 +81,8 @@ def analyse(run_dir: str, episodes: int, exploration_noise: float | None = None)
     """
     checkpoint = _checkpoint(run_dir)
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
-    torch.manual_seed(seed)  # the exploration policy's samples
+    if exploration_noise is not None:  # the exploration policy's samples
+        torch.manual_seed(seed)
     _, played = play_checkpoint(checkpoint, episodes, seed, exploration_noise=exploration_noise)
     row = {"return": episode_returns(played).mean().item()}
     row.update(
