@@ -13,11 +13,13 @@ and the action taken. A factor far below 1 is what a better policy would have to
 the exploration policy's episodes, noise and all), which is what the world model learnt from.
 ``--exploration-noise S`` plays the held-out episodes with the final checkpoint's exploration
 policy instead (posterior and actor samples, Gaussian noise of std ``S``; torch seeded with the
-held-out seed): what that policy would collect at that noise.
+held-out seed): what that policy would collect at that noise; with ``--posterior-mean`` it acts
+from the posterior mean instead of a sample (the training script's ``sample_posterior=false``).
 
     python benchmarks/cartpole_reward_terms.py runs/learning/cartpole-balance_dreamer_s0
     python benchmarks/cartpole_reward_terms.py runs/swap/cartpole-balance_dmwm_ac_s2 --collected 25
     python benchmarks/cartpole_reward_terms.py RUN_DIR --episodes 10 --exploration-noise 0.3
+    python benchmarks/cartpole_reward_terms.py RUN_DIR --exploration-noise 0.3 --posterior-mean
 """
 
 from __future__ import annotations
@@ -74,16 +76,28 @@ def _factor_means(observation: torch.Tensor, action: torch.Tensor, mask: torch.T
     return row
 
 
-def analyse(run_dir: str, episodes: int, exploration_noise: float | None = None) -> dict:
+def analyse(
+    run_dir: str,
+    episodes: int,
+    exploration_noise: float | None = None,
+    sample_posterior: bool | None = None,
+) -> dict:
     """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means.
 
-    Deterministic, or with ``exploration_noise`` the exploration policy at that noise.
+    Deterministic, or with ``exploration_noise`` the exploration policy at that noise, acting
+    from a posterior sample or mean as ``sample_posterior`` says (``None``: as the run did).
     """
     checkpoint = _checkpoint(run_dir)
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
     if exploration_noise is not None:  # the exploration policy's samples
         torch.manual_seed(seed)
-    _, played = play_checkpoint(checkpoint, episodes, seed, exploration_noise=exploration_noise)
+    _, played = play_checkpoint(
+        checkpoint,
+        episodes,
+        seed,
+        exploration_noise=exploration_noise,
+        sample_posterior=sample_posterior,
+    )
     row = {"return": episode_returns(played).mean().item()}
     row.update(
         _factor_means(played.get(("next", "observation")), played.get("action"), played["mask"])
@@ -137,13 +151,21 @@ def main(argv: list[str] | None = None) -> None:
         metavar="S",
         help="held-out episodes of the exploration policy with noise std S, not deterministic",
     )
+    parser.add_argument(
+        "--posterior-mean",
+        action="store_true",
+        help="with --exploration-noise: act from the posterior mean, not a sample",
+    )
     args = parser.parse_args(argv)
+    if args.posterior_mean and args.exploration_noise is None:
+        parser.error("--posterior-mean needs --exploration-noise")
     columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95")
     print("| run | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for run_dir in args.runs:
         if args.collected is None:
-            row = analyse(run_dir, args.episodes, args.exploration_noise)
+            sample = False if args.posterior_mean else None
+            row = analyse(run_dir, args.episodes, args.exploration_noise, sample)
         else:
             row = analyse_collected(run_dir, args.collected)
         cells = [f"{row['return']:.1f}", *(f"{row[c]:.3f}" for c in columns[1:])]

@@ -138,6 +138,7 @@ class TrainConfig:
     batch_length: int = 50  # L: steps per slice (Dreamer-v1: 50; Table 3 and the paper preset: 64)
     imagination_horizon: int = 30  # H
     exploration_noise: float = 0.3
+    sample_posterior: bool = True  # collection acts from a posterior sample (Dreamer) or its mean
     replay_size: int = 1_000_000  # transitions kept
     grad_clip: float = 100.0
     eval_every: int = 10  # episodes between evaluations

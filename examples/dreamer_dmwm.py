@@ -508,6 +508,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         build_acting(cfg, agent, train_env),
         train_env.action_spec.to(device),
         exploration_noise=cfg.exploration_noise,
+        sample_posterior=cfg.sample_posterior,
     ).to(device)
     # evaluation acts with its own planner: its warm-start plan never carries into collection
     eval_policy = make_policy(

@@ -33,6 +33,19 @@ def test_exploration_noise_plays_the_seeded_exploration_policy(tiny_run_dir):
     assert analyse(str(tiny_run_dir), 1, exploration_noise=10.0)["|u| > 0.9"] > 0.8
 
 
+def test_posterior_mean_plays_the_exploration_policy_from_the_posterior_mean(tiny_run_dir):
+    sampled = analyse(str(tiny_run_dir), 1, exploration_noise=0.0)
+    from_mean = analyse(str(tiny_run_dir), 1, exploration_noise=0.0, sample_posterior=False)
+    assert from_mean == analyse(str(tiny_run_dir), 1, exploration_noise=0.0, sample_posterior=False)
+    assert from_mean["return"] != sampled["return"]
+    assert from_mean["return"] != analyse(str(tiny_run_dir), 1)["return"]  # the actor samples
+
+
+def test_posterior_mean_needs_exploration_noise(tiny_run_dir):
+    with pytest.raises(SystemExit):
+        main([str(tiny_run_dir), "--posterior-mean"])
+
+
 def test_collected_and_exploration_noise_are_exclusive(tiny_run_dir):
     with pytest.raises(SystemExit):
         main([str(tiny_run_dir), "--collected", "1", "--exploration-noise", "0.3"])

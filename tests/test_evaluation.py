@@ -439,6 +439,14 @@ class TestRuns:
         assert noisy.abs().max() <= 1  # projected onto the action spec
         assert (noisy.abs() > 0.9).float().mean() > 0.8  # std 10: nearly always at a bound
         assert (sampled.abs() > 0.9).float().mean() < (noisy.abs() > 0.9).float().mean()
+        # the run's own sample_posterior by default; False acts from the posterior mean
+        torch.manual_seed(7)
+        from_mean = play_checkpoint(
+            checkpoint, 1, seed=3, exploration_noise=0.0, sample_posterior=False
+        )[1]["action"][0]
+        assert not torch.allclose(from_mean, sampled)
+        checkpoint["config"]["sample_posterior"] = False
+        assert torch.equal(actions(0.0), from_mean)
 
     def test_a_dmwm_gd_run_is_evaluated_with_its_planner(self, tmp_path):
         tiny = {"horizon": 2, "candidates": 4, "iterations": 1, "value_bootstrap": False}

@@ -209,6 +209,27 @@ def test_imagination_sample_false_rolls_the_prior_mean(tmp_path):
     assert math.isfinite(mean["loss_actor"]) and mean["loss_actor"] != sampled["loss_actor"]
 
 
+def test_sample_posterior_false_collects_from_the_posterior_mean(tmp_path):
+    """Same seed: the random seed episode is equal, the policy's episode after it is not."""
+    returns = {}
+    for sample in ("true", "false"):
+        run_dir = tmp_path / f"sample_{sample}"
+        args = [
+            f"hydra.run.dir={run_dir}",
+            *TINY,
+            "exploration_noise=0",
+            f"sample_posterior={sample}",
+        ]
+        run(["algo=dreamer", *args], tmp_path)
+        lines = (run_dir / "logs" / "scalars" / "train" / "episode_return.csv").read_text()
+        returns[sample] = [float(line.split(",")[-1]) for line in lines.split()]
+        config = torch.load(run_dir / "checkpoints" / "last.pt", weights_only=False)["config"]
+        assert config["sample_posterior"] == (sample == "true")
+    assert len(returns["true"]) == len(returns["false"]) == 2
+    assert returns["true"][0] == returns["false"][0]
+    assert returns["true"][1] != returns["false"][1]
+
+
 @pytest.mark.parametrize("algo", ["dmwm_ac", "dreamer"])
 def test_logic_reward_shaping_changes_the_actor_loss_of_dmwm_ac_only(tmp_path, algo):
     plain = first_update(tmp_path, algo, "actor_critic.logic_reward_shaping=0")

@@ -75,6 +75,25 @@ class TestPolicy:
         assert noisy.abs().max() <= 2.0  # projected onto the action spec
         assert (noisy.abs() == 2.0).any()
 
+    def test_sample_posterior_off_explores_from_the_posterior_mean(self):
+        env, wm, policy = make_setup()
+        td = env.reset()
+        policy_mean = make_policy(
+            wm, policy.module[2], env.action_spec, exploration_noise=0.3, sample_posterior=False
+        )
+        filter_sample = TensorDictSequential(*policy.module[:2])
+        filter_mean = TensorDictSequential(*policy_mean.module[:2])
+        with set_exploration_type(ExplorationType.RANDOM):
+            sampled = torch.stack([filter_sample(td.clone())["state"] for _ in range(10)])
+            means = torch.stack([filter_mean(td.clone())["state"] for _ in range(10)])
+            # the actor and the noise still draw
+            actions = torch.stack([policy_mean(td.clone())["action"] for _ in range(10)])
+        assert sampled.std(0).min() > 0
+        assert (means == means[0]).all()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            torch.testing.assert_close(means[0], filter_sample(td.clone())["state"])
+        assert actions.std(0).min() > 0
+
     def test_action_spec_mismatch_raises(self):
         env, wm, _ = make_setup()
         actor = make_actor(env.action_spec, state_dim=4, belief_dim=16, num_cells=16)

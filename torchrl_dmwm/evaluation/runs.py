@@ -196,6 +196,7 @@ def play_checkpoint(
     *,
     acting: Callable[[DMWMAgent, EnvBase], torch.nn.Module] | None = None,
     exploration_noise: float | None = None,
+    sample_posterior: bool | None = None,
 ):
     """Rebuild a checkpoint's agent and env and play episodes with it.
 
@@ -215,6 +216,9 @@ def play_checkpoint(
         exploration_noise: play the exploration policy of training collection instead
             (posterior and actor samples from torch's global generator, plus Gaussian noise of
             this std; 0 keeps the samples alone).
+        sample_posterior: with ``exploration_noise``, act from a posterior sample (``True``) or
+            its mean (``False``); ``None`` (default) as the run collected (its
+            ``sample_posterior``, ``True`` for runs of versions without it).
 
     Returns:
         ``(agent, episodes)``: the :class:`DMWMAgent` in eval mode and the ``[E, T]`` episodes
@@ -232,7 +236,15 @@ def play_checkpoint(
             noise, exploration = 0.0, ExplorationType.DETERMINISTIC
         else:
             noise, exploration = exploration_noise, ExplorationType.RANDOM
-        policy = make_policy(agent.world_model, picker, agent.action_spec, exploration_noise=noise)
+        if sample_posterior is None:
+            sample_posterior = checkpoint.get("config", {}).get("sample_posterior", True)
+        policy = make_policy(
+            agent.world_model,
+            picker,
+            agent.action_spec,
+            exploration_noise=noise,
+            sample_posterior=sample_posterior,
+        )
         return agent, collect_episodes(env, policy, n_episodes, exploration=exploration)
     finally:
         env.close()

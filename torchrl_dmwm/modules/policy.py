@@ -2,10 +2,11 @@
 
 At every env step the policy embeds the new observation, updates the posterior
 ``q(z_t | h_t, o_t)`` from the belief carried over (which already holds the previous action),
-acts, adds Gaussian exploration noise (``ExplorationType.RANDOM`` or none set), projects the
-action onto the action spec, and computes the next belief ``h_{t+1} = f(h_t, z_t, a_t)`` from the
-action actually executed (with ``z_t = 0`` at an episode's first step, as in training). The
-recurrent ``"state"`` / ``"belief"`` are declared with a ``TensorDictPrimer`` (zeros), so TorchRL
+acts from a posterior sample when exploring (Dreamer's practice; or from its mean), adds
+Gaussian exploration noise (``ExplorationType.RANDOM`` or none set), projects the action onto
+the action spec, and computes the next belief ``h_{t+1} = f(h_t, z_t, a_t)`` from the action
+actually executed (with ``z_t = 0`` at an episode's first step, as in training). The recurrent
+``"state"`` / ``"belief"`` are declared with a ``TensorDictPrimer`` (zeros), so TorchRL
 collectors reset them at every episode start.
 
 The stored root ``"state"`` / ``"belief"`` of step ``t`` are the posterior at ``o_t``: the layout
@@ -45,19 +46,20 @@ class _ActingEncoder(nn.Module):
 
 
 class _PosteriorFilter(nn.Module):
-    """Posterior state: a sample when exploring, else the mean.
+    """Posterior state: a sample when exploring (unless ``sample`` is off), else the mean.
 
     Exploring is ``ExplorationType.RANDOM`` or unset, as for TorchRL's exploration modules; any
     other type (deterministic, mode, mean, median) takes the mean.
     """
 
-    def __init__(self, posterior: nn.Module):
+    def __init__(self, posterior: nn.Module, sample: bool = True):
         super().__init__()
         self.posterior = posterior
+        self.sample = sample
 
     def forward(self, belief: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
         mean, _, sample = self.posterior(belief, embedding)
-        if exploration_type() in (ExplorationType.RANDOM, None):
+        if self.sample and exploration_type() in (ExplorationType.RANDOM, None):
             return sample
         return mean
 
@@ -117,6 +119,8 @@ class DMWMPolicy(TensorDictSequential):
             (e.g. :func:`~torchrl_dmwm.modules.make_actor`).
         action_spec: the env's action spec (actions are projected onto it).
         exploration_noise: std of the additive Gaussian noise (Table 3: 0.3); 0 disables it.
+        sample_posterior: when exploring, act from a sample of the posterior state (Dreamer's
+            practice, the default) or, if ``False``, from its mean; the actor still samples.
     """
 
     def __init__(
@@ -126,6 +130,7 @@ class DMWMPolicy(TensorDictSequential):
         action_spec: TensorSpec,
         *,
         exploration_noise: float = 0.3,
+        sample_posterior: bool = True,
     ):
         if action_spec.shape[-1] != world_model.action_dim:
             raise ValueError(
@@ -140,7 +145,7 @@ class DMWMPolicy(TensorDictSequential):
                 out_keys=["encoded_latents"],
             ),
             TensorDictModule(
-                _PosteriorFilter(world_model.posterior),
+                _PosteriorFilter(world_model.posterior, sample=sample_posterior),
                 in_keys=["belief", "encoded_latents"],
                 out_keys=["state"],
             ),
@@ -179,6 +184,13 @@ def make_policy(
     action_spec: TensorSpec,
     *,
     exploration_noise: float = 0.3,
+    sample_posterior: bool = True,
 ) -> DMWMPolicy:
     """Build the acting policy; see :class:`DMWMPolicy`."""
-    return DMWMPolicy(world_model, actor, action_spec, exploration_noise=exploration_noise)
+    return DMWMPolicy(
+        world_model,
+        actor,
+        action_spec,
+        exploration_noise=exploration_noise,
+        sample_posterior=sample_posterior,
+    )
