@@ -7,7 +7,9 @@ margin 5)) / 2``. This script loads runs' last checkpoints, plays deterministic 
 the script's evaluation does) and prints, per run, the return and the mean of every factor
 over the agent steps, read from the observation after each step (``[x, cos θ, sin θ, x', θ']``)
 and the action taken. A factor far below 1 is what a better policy would have to fix: a mean
-``small_control`` of 0.8 caps the return at 800, whatever the pole does.
+``small_control`` of 0.8 caps the return at 800, whatever the pole does. ``falls / ep.`` counts
+the steps per episode where the pole passes below horizontal (``cos θ`` from ``≥ 0`` to ``< 0``):
+a policy that lets the pole drift, fall and swings it back up again loses about 100 per fall.
 
 ``--collected N`` reads the run's own training episodes from the ``N``-th on instead (its replay:
 the exploration policy's episodes, noise and all), which is what the world model learnt from.
@@ -67,12 +69,21 @@ def _checkpoint(run_dir: str) -> dict:
     return checkpoint
 
 
-def _factor_means(observation: torch.Tensor, action: torch.Tensor, mask: torch.Tensor) -> dict:
-    """Mean of every factor, ``|u| > 0.9`` and ``upright > 0.95`` over the steps in ``mask``."""
+def _factor_means(
+    observation: torch.Tensor, action: torch.Tensor, mask: torch.Tensor, first: torch.Tensor
+) -> dict:
+    """Mean of every factor, ``|u| > 0.9``, ``upright > 0.95`` and falls per episode.
+
+    Over the steps in ``mask``; ``first`` (same shape) marks every episode's first step, and the
+    kept steps of one episode are consecutive in row-major order.
+    """
     factors = reward_factors(observation, action)
     row = {name: factors[name][mask].mean().item() for name in FACTORS}
     row["|u| > 0.9"] = (action[..., 0][mask].abs() > 0.9).double().mean().item()
     row["upright > 0.95"] = (factors["upright"][mask] > 0.95).double().mean().item()
+    cos, first = observation[..., 1][mask], first[mask]
+    falls = (cos[:-1] >= 0) & (cos[1:] < 0) & ~first[1:]  # not across an episode boundary
+    row["falls / ep."] = falls.sum().item() / first.sum().item()
     return row
 
 
@@ -99,8 +110,11 @@ def analyse(
         sample_posterior=sample_posterior,
     )
     row = {"return": episode_returns(played).mean().item()}
+    mask = played["mask"]
+    first = torch.zeros_like(mask)
+    first[:, 0] = True
     row.update(
-        _factor_means(played.get(("next", "observation")), played.get("action"), played["mask"])
+        _factor_means(played.get(("next", "observation")), played.get("action"), mask, first)
     )
     return row
 
@@ -127,10 +141,13 @@ def analyse_collected(run_dir: str, first_episode: int) -> dict:
     first_steps = torch.nonzero(starts).squeeze(-1)
     if first_episode >= len(first_steps):
         raise ValueError(f"{run_dir}: no stored episode from episode {first_episode} on.")
-    steps = data[int(first_steps[first_episode]) :]  # the kept episodes, end to end
+    kept_from = int(first_steps[first_episode])
+    steps = data[kept_from:]  # the kept episodes, end to end
     row = {"return": steps["next", "reward"].sum().item() / (len(first_steps) - first_episode)}
     mask = torch.ones(len(steps), dtype=torch.bool)
-    row.update(_factor_means(steps["next", "observation"], steps["action"], mask))
+    row.update(
+        _factor_means(steps["next", "observation"], steps["action"], mask, starts[kept_from:])
+    )
     return row
 
 
@@ -159,7 +176,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.posterior_mean and args.exploration_noise is None:
         parser.error("--posterior-mean needs --exploration-noise")
-    columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95")
+    columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95", "falls / ep.")
     print("| run | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for run_dir in args.runs:

@@ -1,8 +1,15 @@
 """benchmarks/cartpole_reward_terms.py: DMC's cartpole reward factors of a run's episodes."""
 
 import pytest
+import torch
 
-from benchmarks.cartpole_reward_terms import FACTORS, analyse, analyse_collected, main
+from benchmarks.cartpole_reward_terms import (
+    FACTORS,
+    _factor_means,
+    analyse,
+    analyse_collected,
+    main,
+)
 
 
 def logged_returns(run_dir):
@@ -18,6 +25,21 @@ def test_collected_episodes_are_the_ones_the_run_logged(tiny_run_dir):
         kept = returns[first:]
         assert row["return"] == pytest.approx(sum(kept) / len(kept), rel=1e-5)
         assert all(0.0 <= row[name] <= 1.0 for name in (*FACTORS, "|u| > 0.9", "upright > 0.95"))
+        assert row["falls / ep."] >= 0
+
+
+def test_falls_count_the_pole_passing_below_horizontal_within_an_episode():
+    # episode 1 falls once and is swung back up; episode 2 starts hanging (no fall at its start,
+    # though the step before it was upright) and swings up; a masked-out step falls but is padding
+    cos = torch.tensor([[1.0, 0.5, -0.5, -1.0, 0.5, 1.0], [-1.0, -0.5, 0.5, 1.0, 1.0, -1.0]])
+    observation = torch.zeros(2, 6, 5)
+    observation[..., 1] = cos
+    mask = torch.tensor([[True] * 6, [True] * 5 + [False]])
+    first = torch.zeros(2, 6, dtype=torch.bool)
+    first[:, 0] = True
+    row = _factor_means(observation, torch.zeros(2, 6, 1), mask, first)
+    assert row["falls / ep."] == 0.5
+    assert row["upright"] == pytest.approx(((cos[mask] + 1) / 2).mean().item())
 
 
 def test_collected_from_past_the_last_episode_is_refused(tiny_run_dir):
