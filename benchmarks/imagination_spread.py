@@ -4,14 +4,16 @@ Dreamer's actor imagines with a *sample* of the prior state at every step
 (``DMWMImaginationEnv(sample=True)``, ``actor_critic.imagination_sample=true``). On a
 deterministic task the real trajectory is one line; this script shows how wide the model's
 sampled imagination of it is. For a run's last checkpoint it plays one real episode with a
-constant action (default 0: on cartpole-balance, holding still from the upright start), filters
-the first ``--context`` steps through the posterior, then rolls the prior ``--horizon`` steps with
-the episode's real actions: once with the prior mean and ``--samples`` times with prior samples.
+constant action (default 0: on cartpole-balance, holding still from the upright start) or, with
+``--policy``, with the run's deterministic policy (as its evaluation acts), filters the first
+``--context`` steps through the posterior, then rolls the prior ``--horizon`` steps with the
+episode's real actions: once with the prior mean and ``--samples`` times with prior samples.
 Per step it prints the real reward, the mean rollout's predicted reward, the sampled rollouts'
 mean ± std, and the observation errors (squared, averaged over the elements) of the mean rollout
 and of the samples, with the samples' spread (std over the samples, averaged over the elements).
 
     python benchmarks/imagination_spread.py runs/learning/cartpole-balance_dreamer_s0
+    python benchmarks/imagination_spread.py RUN_DIR --policy --context 3 --horizon 22
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from torchrl_dmwm.evaluation.runs import (  # noqa: E402
     CHECKPOINT_FILE,
     HELD_OUT_SEED_OFFSET,
     checkpoint_env,
+    play_checkpoint,
 )
 
 
@@ -84,7 +87,11 @@ def spread(agent: DMWMAgent, episode, context: int, horizon: int, samples: int) 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", help="a run directory with checkpoints/last.pt")
-    parser.add_argument("--action", type=float, default=0.0, help="the constant real action")
+    acting = parser.add_mutually_exclusive_group()
+    acting.add_argument("--action", type=float, default=0.0, help="the constant real action")
+    acting.add_argument(
+        "--policy", action="store_true", help="act with the run's deterministic policy"
+    )
     parser.add_argument("--context", type=int, default=5)
     parser.add_argument("--horizon", type=int, default=15)
     parser.add_argument("--samples", type=int, default=256)
@@ -95,14 +102,19 @@ def main(argv: list[str] | None = None) -> None:
     checkpoint = torch.load(
         f"{args.run_dir}/{CHECKPOINT_FILE}", map_location="cpu", weights_only=False
     )
-    agent = DMWMAgent.from_checkpoint(checkpoint["agent"]).eval()
-    env = checkpoint_env(
-        checkpoint, int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET + args.seed
-    )
-    constant = torch.full(env.action_spec.shape, args.action)
-    episode = env.rollout(args.context + args.horizon, lambda td: td.set("action", constant))
+    seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET + args.seed
+    if args.policy:
+        agent, played = play_checkpoint(checkpoint, 1, seed)
+        episode = played[0][played["mask"][0]]
+        acted = "the run's deterministic policy"
+    else:
+        agent = DMWMAgent.from_checkpoint(checkpoint["agent"]).eval()
+        env = checkpoint_env(checkpoint, seed)
+        constant = torch.full(env.action_spec.shape, args.action)
+        episode = env.rollout(args.context + args.horizon, lambda td: td.set("action", constant))
+        acted = f"constant action {args.action}"
     rows = spread(agent, episode, args.context, args.horizon, args.samples)
-    print(f"{args.run_dir}: constant action {args.action}, {args.samples} samples")
+    print(f"{args.run_dir}: {acted}, {args.samples} samples")
     print(
         "| step | real reward | mean rollout | samples (mean ± std) | obs MSE mean rollout "
         "| obs MSE samples | samples' spread |"
