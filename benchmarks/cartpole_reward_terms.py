@@ -9,7 +9,7 @@ over the agent steps, read from the observation after each step (``[x, cos θ, s
 and the action taken. A factor far below 1 is what a better policy would have to fix: a mean
 ``small_control`` of 0.8 caps the return at 800, whatever the pole does. ``falls / ep.`` counts
 the steps per episode where the pole passes below horizontal (``cos θ`` from ``≥ 0`` to ``< 0``):
-a policy that lets the pole drift, fall and swings it back up again loses about 100 per fall.
+a balance policy that lets the pole drift, fall and swings it back up loses about 75 per fall.
 
 ``--collected N`` reads the run's own training episodes from the ``N``-th on instead (its replay:
 the exploration policy's episodes, noise and all), which is what the world model learnt from.
