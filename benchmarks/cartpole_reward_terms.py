@@ -41,6 +41,7 @@ from torchrl_dmwm.evaluation.episodes import episode_returns  # noqa: E402
 from torchrl_dmwm.evaluation.runs import (  # noqa: E402
     CHECKPOINT_FILE,
     HELD_OUT_SEED_OFFSET,
+    checkpoint_planner,
     play_checkpoint,
 )
 
@@ -106,6 +107,7 @@ def analyse(
         checkpoint,
         episodes,
         seed,
+        acting=checkpoint_planner(checkpoint),  # a dmwm_gd run acts by its planner
         exploration_noise=exploration_noise,
         sample_posterior=sample_posterior,
     )

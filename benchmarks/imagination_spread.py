@@ -31,6 +31,7 @@ from torchrl_dmwm.evaluation.runs import (  # noqa: E402
     CHECKPOINT_FILE,
     HELD_OUT_SEED_OFFSET,
     checkpoint_env,
+    checkpoint_planner,
     play_checkpoint,
 )
 
@@ -104,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET + args.seed
     if args.policy:
-        agent, played = play_checkpoint(checkpoint, 1, seed)
+        agent, played = play_checkpoint(checkpoint, 1, seed, acting=checkpoint_planner(checkpoint))
         episode = played[0][played["mask"][0]]
         acted = "the run's deterministic policy"
     else:
