@@ -30,6 +30,8 @@ class WorldModelConfig:
     free_nats: float = 3.0  # KL free nats per (batch, time) element
     dyn_weight: float = 1.0  # KL[sg(q) || p]
     rep_weight: float = 1.0  # KL[q || sg(p)]
+    reco_weight: float = 1.0  # observation reconstruction error
+    reward_weight: float = 1.0  # reward error
     lr: float = 1e-3  # Adam learning rate
     eps: float = 1e-4  # Adam epsilon
 

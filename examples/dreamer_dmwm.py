@@ -247,6 +247,27 @@ def build_acting(cfg: DictConfig, agent: DMWMAgent, env) -> torch.nn.Module:
     )
 
 
+def build_model_loss(cfg: DictConfig, agent: DMWMAgent) -> DMWMLoss:
+    """System 1 + System 2 + feedback (Eq. 12-16); ``algo=dreamer`` turns the feedback off."""
+    dmwm = cfg.algo != "dreamer"
+    wm = cfg.world_model
+    return DMWMLoss(
+        agent.world_model,
+        agent.linn,
+        free_nats=wm.free_nats,
+        dyn_weight=wm.dyn_weight,
+        rep_weight=wm.rep_weight,
+        reco_weight=wm.reco_weight,
+        reward_weight=wm.reward_weight,
+        feedback_posterior_weight=cfg.feedback.posterior if dmwm else 0.0,
+        feedback_imagination_weight=cfg.feedback.imagination if dmwm else 0.0,
+        feedback_posterior_depth=cfg.feedback.posterior_depth,
+        imagination_horizon=cfg.imagination_horizon,
+        imagination_starts=cfg.feedback.imagination_starts,
+        actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
+    )
+
+
 def build_logger(cfg: DictConfig, run_dir: Path, saved_state: dict | None = None):
     """TorchRL logger in ``run_dir/logs`` (``None`` for ``logger=none``).
 
@@ -530,19 +551,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 
     # Losses: System 1 + System 2 + feedback (DMWMLoss), actor and value in imagination (TorchRL).
     dmwm = cfg.algo != "dreamer"
-    model_loss = DMWMLoss(
-        agent.world_model,
-        agent.linn,
-        free_nats=cfg.world_model.free_nats,
-        dyn_weight=cfg.world_model.dyn_weight,
-        rep_weight=cfg.world_model.rep_weight,
-        feedback_posterior_weight=cfg.feedback.posterior if dmwm else 0.0,
-        feedback_imagination_weight=cfg.feedback.imagination if dmwm else 0.0,
-        feedback_posterior_depth=cfg.feedback.posterior_depth,
-        imagination_horizon=cfg.imagination_horizon,
-        imagination_starts=cfg.feedback.imagination_starts,
-        actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
-    )
+    model_loss = build_model_loss(cfg, agent)
     imagination_env = TransformedEnv(
         DMWMImaginationEnv.from_world_model(
             agent.world_model, train_env, sample=cfg.actor_critic.imagination_sample

@@ -390,6 +390,28 @@ def test_linn_entries_reach_the_agent(script):
     assert (linn.kappa, linn.negatives_from, linn.and_op.deterministic) == (1.0, "batch", False)
 
 
+def test_world_model_weights_and_the_feedback_reach_the_loss(script):
+    pytest.importorskip("gymnasium")
+    from dmwm_config import register_configs
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_dmwm import make_env
+
+    register_configs()
+    env = make_env("gym:Pendulum-v1")
+    weights = {"free_nats": 0.5, "dyn_weight": 0.5, "rep_weight": 0.1, "reco_weight": 4.0}
+    weights["reward_weight"] = 2.0
+    overrides = [f"world_model.{k}={v}" for k, v in weights.items()] + ["feedback.posterior=0.7"]
+    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
+        changed = compose("config", overrides=overrides)
+        dreamer = compose("config", overrides=[*overrides, "algo=dreamer"])
+    loss = script.build_model_loss(changed, script.build_agent(changed, env))
+    assert {k: getattr(loss, k) for k in weights} == weights
+    assert loss.feedback_posterior_weight == 0.7
+    loss = script.build_model_loss(dreamer, script.build_agent(dreamer, env))
+    assert (loss.feedback_posterior_weight, loss.reco_weight) == (0.0, 4.0)
+
+
 @pytest.mark.parametrize(
     "bad, message",
     [
