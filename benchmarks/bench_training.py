@@ -24,7 +24,14 @@ iterations. Each iteration is split into its updates (seconds per update) and th
 (collection and bookkeeping), so the table also gives the ratio at the presets' ``C`` (cpu 30,
 paper 100) as derived from the measured parts, without running hundreds of updates.
 
+Our script runs its default ``cpu`` preset under the given sizes (with its entropy bonus, replay
+value loss, Adam-trained LINN with 4 negatives and 256 imagination-feedback starts: work that
+TorchRL's loop does not do); ``--preset paper`` runs Table 3's settings instead, the comparison
+to make at the paper's sizes.
+
     python benchmarks/bench_training.py --iterations 2 --collect-interval 5 --threads 1 --render-64
+    python benchmarks/bench_training.py --batch-size 50 --batch-length 64 --horizon 30 --depth 30 \
+        --iterations 1 --collect-interval 5 --threads 1 --render-64 --preset paper
 """
 
 from __future__ import annotations
@@ -174,10 +181,12 @@ def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> dict[str,
     bookkeeping; the first iteration (the random seed episode and its updates) is left out.
     """
     overrides = [
+        f"preset={args.preset}",
         f"algo={algo}",
         f"obs={'state' if args.state else 'pixels'}",
         f"hydra.run.dir={run_dir}",
         "seed_episodes=1",
+        "replay_size=100000",  # the paper preset's 1e6 frames would be a 12 GB memmap
         f"total_env_steps={1000 * (args.iterations + 1)}",
         f"collect_interval={args.collect_interval}",
         f"batch_size={args.batch_size}",
@@ -228,6 +237,13 @@ def main() -> None:
         "--render-64", action="store_true", help="TorchRL's env renders at 64x64, not 240x320"
     )
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--preset",
+        default="cpu",
+        choices=["cpu", "paper"],
+        help="our script's preset under the sizes above (paper: Table 3's LINN, KL and "
+        "actor-critic settings, the imagination feedback from all B * L starts)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as scratch:
@@ -243,7 +259,7 @@ def main() -> None:
     print(
         f"cartpole-swingup {obs}, B {args.batch_size} L {args.batch_length} H {args.horizon} "
         f"α {args.depth}, C {args.collect_interval} updates per 1000-step episode, "
-        f"{args.threads} threads{', ours bf16' if args.bf16 else ''}"
+        f"{args.threads} threads{', ours bf16' if args.bf16 else ''}, our preset {args.preset}"
         f"{render}; medians of "
         f"{args.iterations} iterations after the seed episode's"
     )
