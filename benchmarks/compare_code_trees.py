@@ -107,19 +107,22 @@ def run_updates(tree: Path, checkpoint: Path, batches: Path, deterministic: bool
     if deterministic:
         _set_deterministic(agent.linn)
     dmwm = cfg.algo != "dreamer"
-    model_loss = DMWMLoss(
-        agent.world_model,
-        agent.linn,
-        free_nats=cfg.world_model.free_nats,
-        dyn_weight=cfg.world_model.dyn_weight,
-        rep_weight=cfg.world_model.rep_weight,
-        feedback_posterior_weight=cfg.feedback.posterior if dmwm else 0.0,
-        feedback_imagination_weight=cfg.feedback.imagination if dmwm else 0.0,
-        feedback_posterior_depth=cfg.feedback.posterior_depth,
-        imagination_horizon=cfg.imagination_horizon,
-        imagination_starts=cfg.feedback.imagination_starts,
-        actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
-    )
+    if hasattr(script, "build_model_loss"):
+        model_loss = script.build_model_loss(cfg, agent)
+    else:  # trees before ef1755b built the loss inside train(), with these weights only
+        model_loss = DMWMLoss(
+            agent.world_model,
+            agent.linn,
+            free_nats=cfg.world_model.free_nats,
+            dyn_weight=cfg.world_model.dyn_weight,
+            rep_weight=cfg.world_model.rep_weight,
+            feedback_posterior_weight=cfg.feedback.posterior if dmwm else 0.0,
+            feedback_imagination_weight=cfg.feedback.imagination if dmwm else 0.0,
+            feedback_posterior_depth=cfg.feedback.posterior_depth,
+            imagination_horizon=cfg.imagination_horizon,
+            imagination_starts=cfg.feedback.imagination_starts,
+            actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
+        )
     ac = cfg.actor_critic
     sample = ac.imagination_sample
     if "LogicConsistency(" in inspect.getsource(script.train):
