@@ -321,6 +321,11 @@ def test_fused_scorer_check_and_supported_forms():
             scorer = FusedConsistency(linn)
             scorer._fp32[name] = scorer._fp32[name] * 1.5
             assert not scorer.check(linn), name
+        # a fold off by 3e-4 of itself (far above fp32 rounding) moves the scores by ~1.5e-5,
+        # twice what a trained LINN's cosine rounding gave: the check passes it
+        scorer = FusedConsistency(linn)
+        scorer._fp32["or_out"] = scorer._fp32["or_out"] * (1 + 3e-4)
+        assert scorer.check(linn)
     bilinear = LINN(wm.feature_dim, ACTION, logic_dim=8, embed_hidden=16, cross="bilinear")
     assert not FusedConsistency.supports(bilinear)
 

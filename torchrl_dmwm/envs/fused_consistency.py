@@ -317,7 +317,11 @@ class FusedConsistency:
     def check(self, linn: LINN, seed: int = 0) -> bool:
         """Whether the fused steps give ``linn.consistency`` (and depth 0) on a random trajectory.
 
-        The trajectory is longer than the window, so that it wraps; computed in fp32.
+        The trajectory is longer than the window, so that it wraps; computed in fp32. The
+        tolerance allows the rounding of the folded products: on a trained LINN (state
+        cartpole-balance at 50k env steps) one score in the middle of Sim's range, where the
+        cosine is ill-conditioned, differed by 7.5e-6 while the rest agreed to 1e-7; a wrong
+        fold moves the scores by 1e-2 or more.
         """
         gen = torch.Generator().manual_seed(seed)
         steps, device = self.window + 2, self._fp32["first"].device
@@ -337,6 +341,6 @@ class FusedConsistency:
             self._rings, self._features, self._count, self._carry = None, None, 0, None
 
         def close(a, b):
-            return bool(torch.allclose(torch.stack(a, -1), b, rtol=1e-5, atol=1e-6))
+            return bool(torch.allclose(torch.stack(a, -1), b, rtol=1e-4, atol=1e-5))
 
         return close(got, expected) and close(got0, expected0)
