@@ -268,6 +268,87 @@ def build_model_loss(cfg: DictConfig, agent: DMWMAgent) -> DMWMLoss:
     )
 
 
+def build_actor_critic(
+    cfg: DictConfig, agent: DMWMAgent, env
+) -> tuple[DreamerActorLoss, DreamerValueLoss]:
+    """TorchRL's Dreamer actor and value losses, imagining through ``LogicConsistency``.
+
+    ``env`` is a real env of the run (its specs shape the imagination env). With ``algo=dreamer``
+    System 2 only scores the imagined steps (``train/consistency_imagined``), it never shapes
+    their rewards.
+    """
+    ac = cfg.actor_critic
+    imagination_env = TransformedEnv(
+        DMWMImaginationEnv.from_world_model(agent.world_model, env, sample=ac.imagination_sample),
+        LogicConsistency(
+            agent.linn,
+            reward_shaping=ac.logic_reward_shaping if cfg.algo != "dreamer" else 0.0,
+        ),
+    )
+    actor_loss = DreamerActorLoss(
+        agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
+    )
+    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda)
+    return actor_loss, DreamerValueLoss(agent.value, gamma=ac.gamma)
+
+
+def build_actor_critic_optimizers(cfg: DictConfig, agent: DMWMAgent) -> dict:
+    """Adam for the actor and for the value (Appendix B.1), as ``{"actor", "value"}``."""
+    ac = cfg.actor_critic
+    return {
+        "actor": torch.optim.Adam(agent.actor.parameters(), lr=ac.actor_lr, eps=ac.eps),
+        "value": torch.optim.Adam(agent.value.parameters(), lr=ac.value_lr, eps=ac.eps),
+    }
+
+
+def actor_critic_step(
+    cfg: DictConfig,
+    agent: DMWMAgent,
+    losses: tuple[DreamerActorLoss, DreamerValueLoss],
+    optimizers: dict,
+    batch,
+    device: torch.device,
+) -> tuple[dict, dict]:
+    """One actor and one value step in imagination from the posterior states of ``batch``.
+
+    ``batch`` is a replay batch that ``DMWMLoss`` has filled with ``("next", "state" |
+    "belief")``; ``optimizers`` holds ``"actor"`` and ``"value"``. Returns the logged metrics
+    and the gradient norms before clipping.
+    """
+    ac = cfg.actor_critic
+    actor_loss, value_loss = losses
+    starts = batch.get("next").select("state", "belief").reshape(-1)
+    with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
+        actor_td, imagined = actor_loss(starts)
+        loss_actor = actor_td["loss_actor"]
+        if ac.entropy_weight > 0:
+            entropy = imagined_actor_entropy(agent.actor, imagined)
+            loss_actor = loss_actor - ac.entropy_weight * entropy.sum(-1).mean()
+    grad_norms = {
+        "actor": optimizer_step(
+            loss_actor, optimizers["actor"], agent.actor, cfg.grad_clip, "actor"
+        )
+    }
+    with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
+        value_td, _ = value_loss(imagined)
+        loss_value = value_td["loss_value"]
+        if ac.replay_value_weight > 0:
+            # TorchRL's imagined value loss sums its H steps: weigh the replay states alike
+            replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
+            loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
+    grad_norms["value"] = optimizer_step(
+        loss_value, optimizers["value"], agent.value, cfg.grad_clip, "value"
+    )
+    metrics = {"train/loss_actor": actor_td["loss_actor"].item()}
+    metrics["train/consistency_imagined"] = imagined["next", "logic", "consistency"].mean().item()
+    if ac.entropy_weight > 0:
+        metrics["train/actor_entropy"] = entropy.mean().item()
+    metrics["train/loss_value"] = value_td["loss_value"].item()
+    if ac.replay_value_weight > 0:
+        metrics["train/loss_value_replay"] = replay.item()
+    return metrics, grad_norms
+
+
 def build_logger(cfg: DictConfig, run_dir: Path, saved_state: dict | None = None):
     """TorchRL logger in ``run_dir/logs`` (``None`` for ``logger=none``).
 
@@ -552,21 +633,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     # Losses: System 1 + System 2 + feedback (DMWMLoss), actor and value in imagination (TorchRL).
     dmwm = cfg.algo != "dreamer"
     model_loss = build_model_loss(cfg, agent)
-    imagination_env = TransformedEnv(
-        DMWMImaginationEnv.from_world_model(
-            agent.world_model, train_env, sample=cfg.actor_critic.imagination_sample
-        ),
-        LogicConsistency(
-            agent.linn, reward_shaping=cfg.actor_critic.logic_reward_shaping if dmwm else 0.0
-        ),
-    )
-    actor_loss = DreamerActorLoss(
-        agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
-    )
-    actor_loss.make_value_estimator(
-        ValueEstimators.TDLambda, gamma=cfg.actor_critic.gamma, lmbda=cfg.actor_critic.lmbda
-    )
-    value_loss = DreamerValueLoss(agent.value, gamma=cfg.actor_critic.gamma)
+    actor_critic = build_actor_critic(cfg, agent, train_env)
 
     # One optimiser per part (Algorithm 1).
     model_optim = DMWMOptimizers(
@@ -580,10 +647,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         transition_eps=cfg.world_model.eps,
         grad_clip=cfg.grad_clip,
     )
-    ac = cfg.actor_critic
-    actor_optim = torch.optim.Adam(agent.actor.parameters(), lr=ac.actor_lr, eps=ac.eps)
-    value_optim = torch.optim.Adam(agent.value.parameters(), lr=ac.value_lr, eps=ac.eps)
-    optimizers = {"model": model_optim, "actor": actor_optim, "value": value_optim}
+    optimizers = {"model": model_optim, **build_actor_critic_optimizers(cfg, agent)}
 
     replay_buffer = build_replay_buffer(cfg, run_dir)
     counters = {"env_steps": 0, "episodes": 0, "updates": 0, "wall_time_s": 0.0}
@@ -644,36 +708,12 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
             losses = model_loss(batch)
         grad_norms = model_optim.step(losses)
-        starts = batch.get("next").select("state", "belief").reshape(-1)
-        with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
-            actor_td, imagined = actor_loss(starts)
-            loss_actor = actor_td["loss_actor"]
-            if ac.entropy_weight > 0:
-                entropy = imagined_actor_entropy(agent.actor, imagined)
-                loss_actor = loss_actor - ac.entropy_weight * entropy.sum(-1).mean()
-        grad_norms["actor"] = optimizer_step(
-            loss_actor, actor_optim, agent.actor, cfg.grad_clip, "actor"
-        )
-        with torch.autocast(device.type, torch.bfloat16, enabled=cfg.bf16):
-            value_td, _ = value_loss(imagined)
-            loss_value = value_td["loss_value"]
-            if ac.replay_value_weight > 0:
-                # TorchRL's imagined value loss sums its H steps: weigh the replay states alike
-                replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
-                loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
-        grad_norms["value"] = optimizer_step(
-            loss_value, value_optim, agent.value, cfg.grad_clip, "value"
-        )
         metrics = {f"train/{k}": v.item() for k, v in losses.items()}
-        metrics["train/loss_actor"] = actor_td["loss_actor"].item()
-        metrics["train/consistency_imagined"] = (
-            imagined["next", "logic", "consistency"].mean().item()
+        ac_metrics, ac_grad_norms = actor_critic_step(
+            cfg, agent, actor_critic, optimizers, batch, device
         )
-        if ac.entropy_weight > 0:
-            metrics["train/actor_entropy"] = entropy.mean().item()
-        metrics["train/loss_value"] = value_td["loss_value"].item()
-        if ac.replay_value_weight > 0:
-            metrics["train/loss_value_replay"] = replay.item()
+        metrics.update(ac_metrics)
+        grad_norms.update(ac_grad_norms)
         metrics.update({f"train/grad_norm_{k}": v for k, v in grad_norms.items()})
         return metrics
 
