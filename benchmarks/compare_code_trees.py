@@ -93,15 +93,90 @@ def _set_deterministic(linn) -> None:
             module.deterministic = True
 
 
-def run_updates(tree: Path, checkpoint: Path, batches: Path, deterministic: bool) -> dict:
-    """The tree's training-script update on each batch; the logged terms and parameter norms."""
+def _inline_actor_critic(script, cfg, agent, env, optimizer_states: dict):
+    """The actor + value step of trees before 3a7f916, which had it inside ``train()``."""
     import torch
     from torchrl.envs import TransformedEnv
     from torchrl.objectives import DreamerActorLoss, DreamerValueLoss, ValueEstimators
 
-    from torchrl_dmwm import DMWMLoss, DMWMOptimizers
     from torchrl_dmwm.envs import DMWMImaginationEnv
     from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss
+
+    dmwm = cfg.algo != "dreamer"
+    ac = cfg.actor_critic
+    sample = ac.imagination_sample
+    if "LogicConsistency(" in inspect.getsource(script.train):
+        from torchrl_dmwm.envs import LogicConsistency
+
+        shaping = ac.get("logic_reward_shaping", 0.0) if dmwm else 0.0
+        imagination = TransformedEnv(
+            DMWMImaginationEnv.from_world_model(agent.world_model, env, sample=sample),
+            LogicConsistency(agent.linn, reward_shaping=shaping),
+        )
+    else:
+        imagination = DMWMImaginationEnv(agent.world_model, sample=sample)
+    actor_loss = DreamerActorLoss(
+        agent.actor, agent.value, imagination, imagination_horizon=cfg.imagination_horizon
+    )
+    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda)
+    value_loss = DreamerValueLoss(agent.value, gamma=ac.gamma)
+    actor_optim = torch.optim.Adam(agent.actor.parameters(), lr=ac.actor_lr, eps=ac.eps)
+    value_optim = torch.optim.Adam(agent.value.parameters(), lr=ac.value_lr, eps=ac.eps)
+    actor_optim.load_state_dict(optimizer_states["actor"])
+    value_optim.load_state_dict(optimizer_states["value"])
+    named = len(inspect.signature(script.optimizer_step).parameters) == 5
+
+    def step(loss, optimizer, module, name):
+        extra = (name,) if named else ()
+        return script.optimizer_step(loss, optimizer, module, cfg.grad_clip, *extra)
+
+    def actor_critic(batch) -> dict:
+        starts = batch.get("next").select("state", "belief").reshape(-1)
+        actor_td, imagined = actor_loss(starts)
+        loss_actor = actor_td["loss_actor"]
+        if ac.entropy_weight > 0:
+            entropy = imagined_actor_entropy(agent.actor, imagined)
+            loss_actor = loss_actor - ac.entropy_weight * entropy.sum(-1).mean()
+        record = {"grad_actor": step(loss_actor, actor_optim, agent.actor, "actor")}
+        value_td, _ = value_loss(imagined)
+        loss_value = value_td["loss_value"]
+        if ac.replay_value_weight > 0:
+            replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
+            record["loss_value_replay"] = replay.item()
+            loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
+        record["grad_value"] = step(loss_value, value_optim, agent.value, "value")
+        record["loss_actor"] = actor_td["loss_actor"].item()
+        record["loss_value"] = value_td["loss_value"].item()
+        return record
+
+    return actor_critic
+
+
+def _script_actor_critic(script, cfg, agent, env, optimizer_states: dict):
+    """The tree's own ``actor_critic_step`` (trees from 3a7f916 on), its terms named as above."""
+    import torch
+
+    losses = script.build_actor_critic(cfg, agent, env)
+    optimizers = script.build_actor_critic_optimizers(cfg, agent)
+    for name, optimizer in optimizers.items():
+        optimizer.load_state_dict(optimizer_states[name])
+
+    def actor_critic(batch) -> dict:
+        metrics, grad_norms = script.actor_critic_step(
+            cfg, agent, losses, optimizers, batch, torch.device("cpu")
+        )
+        record = {f"grad_{name}": norm for name, norm in grad_norms.items()}
+        record.update({name.removeprefix("train/"): v for name, v in metrics.items()})
+        return record
+
+    return actor_critic
+
+
+def run_updates(tree: Path, checkpoint: Path, batches: Path, deterministic: bool) -> dict:
+    """The tree's training-script update on each batch; the logged terms and parameter norms."""
+    import torch
+
+    from torchrl_dmwm import DMWMLoss, DMWMOptimizers
 
     script, cfg, state, env, agent = _load_run(tree, checkpoint, env_seed=0)
     if deterministic:
@@ -123,23 +198,6 @@ def run_updates(tree: Path, checkpoint: Path, batches: Path, deterministic: bool
             imagination_starts=cfg.feedback.imagination_starts,
             actor=agent.actor if dmwm and cfg.feedback.imagination > 0 else None,
         )
-    ac = cfg.actor_critic
-    sample = ac.imagination_sample
-    if "LogicConsistency(" in inspect.getsource(script.train):
-        from torchrl_dmwm.envs import LogicConsistency
-
-        shaping = ac.get("logic_reward_shaping", 0.0) if dmwm else 0.0
-        imagination = TransformedEnv(
-            DMWMImaginationEnv.from_world_model(agent.world_model, env, sample=sample),
-            LogicConsistency(agent.linn, reward_shaping=shaping),
-        )
-    else:
-        imagination = DMWMImaginationEnv(agent.world_model, sample=sample)
-    actor_loss = DreamerActorLoss(
-        agent.actor, agent.value, imagination, imagination_horizon=cfg.imagination_horizon
-    )
-    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda)
-    value_loss = DreamerValueLoss(agent.value, gamma=ac.gamma)
     model_optim = DMWMOptimizers(
         model_loss,
         model_lr=cfg.world_model.lr,
@@ -151,16 +209,9 @@ def run_updates(tree: Path, checkpoint: Path, batches: Path, deterministic: bool
         transition_eps=cfg.world_model.eps,
         grad_clip=cfg.grad_clip,
     )
-    actor_optim = torch.optim.Adam(agent.actor.parameters(), lr=ac.actor_lr, eps=ac.eps)
-    value_optim = torch.optim.Adam(agent.value.parameters(), lr=ac.value_lr, eps=ac.eps)
-    optimizers = {"model": model_optim, "actor": actor_optim, "value": value_optim}
-    for name, optimizer in optimizers.items():
-        optimizer.load_state_dict(state["optimizers"][name])
-    named = len(inspect.signature(script.optimizer_step).parameters) == 5
-
-    def step(loss, optimizer, module, name):
-        extra = (name,) if named else ()
-        return script.optimizer_step(loss, optimizer, module, cfg.grad_clip, *extra)
+    model_optim.load_state_dict(state["optimizers"]["model"])
+    build = _script_actor_critic if hasattr(script, "actor_critic_step") else _inline_actor_critic
+    actor_critic = build(script, cfg, agent, env, state["optimizers"])
 
     records = []
     for i, batch in enumerate(torch.load(batches, weights_only=False)):
@@ -168,23 +219,7 @@ def run_updates(tree: Path, checkpoint: Path, batches: Path, deterministic: bool
         losses = model_loss(batch)
         record = {f"grad_{k}": v for k, v in model_optim.step(losses).items()}
         record.update({k: v.item() for k, v in losses.items()})
-        starts = batch.get("next").select("state", "belief").reshape(-1)
-        actor_td, imagined = actor_loss(starts)
-        loss_actor = actor_td["loss_actor"]
-        if ac.entropy_weight > 0:
-            entropy = imagined_actor_entropy(agent.actor, imagined)
-            loss_actor = loss_actor - ac.entropy_weight * entropy.sum(-1).mean()
-        record["grad_actor"] = step(loss_actor, actor_optim, agent.actor, "actor")
-        value_td, _ = value_loss(imagined)
-        loss_value = value_td["loss_value"]
-        if ac.replay_value_weight > 0:
-            replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
-            record["loss_value_replay"] = replay.item()
-            loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
-        record["grad_value"] = step(loss_value, value_optim, agent.value, "value")
-        record["loss_actor"] = actor_td["loss_actor"].item()
-        record["loss_value"] = value_td["loss_value"].item()
-        record["imagined_reward"] = imagined["next", "reward"].mean().item()
+        record.update(actor_critic(batch))
         records.append(record)
     params = {
         name: value.double().norm().item()

@@ -288,7 +288,12 @@ def build_actor_critic(
     actor_loss = DreamerActorLoss(
         agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
     )
-    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda)
+    # time_dim: TorchRL 0.15's actor loss hands the estimator a batch-less tensordict of [B, H, 1]
+    # rewards and values, whose time dim it then takes to be the last (size 1): every λ-return
+    # would be r_t + γ v(s_t+1), whatever λ (tests/test_example.py)
+    actor_loss.make_value_estimator(
+        ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda, time_dim=-2
+    )
     return actor_loss, DreamerValueLoss(agent.value, gamma=ac.gamma)
 
 

@@ -66,3 +66,34 @@ def test_differences_are_found_and_measured(tiny_run):
     lines = acting_table([Path("a"), Path("b")], [acting, moved]).splitlines()
     assert "first step that differs: None" in lines[0]
     assert "largest action difference 0.25, first step that differs: 2" in lines[1]
+
+
+def test_the_inline_actor_critic_of_old_trees_matches_their_scripts_step(tiny_run, monkeypatch):
+    import sys
+
+    from torchrl.objectives import ValueEstimators
+
+    import benchmarks.compare_code_trees as compare
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    import dreamer_dmwm  # the module run_updates loads for the tree ROOT
+
+    def before_the_time_dim_fix(cfg, agent, env):  # trees before it: TorchRL's default time dim
+        actor_loss, value_loss = build(cfg, agent, env)
+        ac = cfg.actor_critic
+        actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda)
+        return actor_loss, value_loss
+
+    checkpoint, batches = tiny_run
+    today = run_updates(ROOT, checkpoint, batches, deterministic=False)
+    build = dreamer_dmwm.build_actor_critic
+    monkeypatch.setattr(dreamer_dmwm, "build_actor_critic", before_the_time_dim_fix)
+    old_script = run_updates(ROOT, checkpoint, batches, deterministic=False)
+    monkeypatch.setattr(compare, "_script_actor_critic", compare._inline_actor_critic)
+    inline = run_updates(ROOT, checkpoint, batches, deterministic=False)
+    assert "consistency_imagined" in old_script["records"][0]
+    for ours, theirs in zip(old_script["records"], inline["records"], strict=True):
+        assert {"loss_actor", "loss_value", "grad_actor", "grad_value"} <= set(theirs)
+        assert {k: ours[k] for k in theirs} == theirs
+    assert old_script["params"] == inline["params"]
+    assert today["records"][0]["loss_actor"] != inline["records"][0]["loss_actor"]

@@ -447,3 +447,29 @@ def test_a_resumed_run_logs_on_into_the_same_wandb_run_or_tensorboard_dir(tmp_pa
         assert len(runs) == 2 and all(r.name.endswith(saved["local"]["id"]) for r in runs)
     else:
         assert len(list((run_dir / "logs").glob("events.out.tfevents.*"))) == 2
+
+
+@pytest.mark.parametrize("lmbda", [0.5, 0.95, 1.0])
+def test_the_actor_loss_bootstraps_td_lambda_returns_along_the_horizon(script, lmbda):
+    # TorchRL 0.15's DreamerActorLoss, left to its own time dim, returns r_t + γ v(s_t+1)
+    pytest.importorskip("gymnasium")
+    from dmwm_config import register_configs
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_dmwm import make_env
+
+    register_configs()
+    env = make_env("gym:Pendulum-v1")
+    gamma, horizon = 0.9, 4
+    overrides = [f"actor_critic.lmbda={lmbda}", f"actor_critic.gamma={gamma}"]
+    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
+        cfg = compose("config", overrides=overrides)
+    actor_loss, _ = script.build_actor_critic(cfg, script.build_agent(cfg, env), env)
+    reward = torch.rand(3, horizon, 1)
+    next_value = 10 * torch.rand(3, horizon, 1)  # v(s_t+1) for t = 0 .. H-1
+    expected = torch.empty_like(reward)
+    expected[:, -1] = reward[:, -1] + gamma * next_value[:, -1]
+    for t in reversed(range(horizon - 1)):  # Dreamer-v1 eq. 6, recursively
+        bootstrap = (1 - lmbda) * next_value[:, t] + lmbda * expected[:, t + 1]
+        expected[:, t] = reward[:, t] + gamma * bootstrap
+    torch.testing.assert_close(actor_loss.lambda_target(reward, next_value), expected)
