@@ -358,6 +358,8 @@ def make_dreamer_v1(
     actor_loss = DreamerActorLoss(
         actor, value, model_based_env, imagination_horizon=horizon, discount_loss=True
     )
+    # TorchRL's default time dim: in 0.15 these targets are r_t + γ v(s_t+1) whatever λ (the
+    # training script passes time_dim=-2); kept, as this is the loop TorchRL's parts give
     actor_loss.make_value_estimator(gamma=gamma, lmbda=lmbda)
     value_loss = DreamerValueLoss(value, discount_loss=True, gamma=gamma)
     return DreamerV1(
