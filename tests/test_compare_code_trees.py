@@ -69,13 +69,11 @@ def test_differences_are_found_and_measured(tiny_run):
 
 
 def test_the_inline_actor_critic_of_old_trees_matches_their_scripts_step(tiny_run, monkeypatch):
-    import sys
-
     from torchrl.objectives import ValueEstimators
 
     import benchmarks.compare_code_trees as compare
 
-    sys.path.insert(0, str(ROOT / "examples"))
+    monkeypatch.syspath_prepend(str(ROOT / "examples"))
     import dreamer_dmwm  # the module run_updates loads for the tree ROOT
 
     def before_the_time_dim_fix(cfg, agent, env):  # trees before it: TorchRL's default time dim
