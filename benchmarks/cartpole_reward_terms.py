@@ -17,11 +17,14 @@ the exploration policy's episodes, noise and all), which is what the world model
 policy instead (posterior and actor samples, Gaussian noise of std ``S``; torch seeded with the
 held-out seed): what that policy would collect at that noise; with ``--posterior-mean`` it acts
 from the posterior mean instead of a sample (the training script's ``sample_posterior=false``).
+``--checkpoint best`` plays the run's ``checkpoints/best.pt`` instead (the agent at its best
+evaluation; the row names its env steps).
 
     python benchmarks/cartpole_reward_terms.py runs/learning/cartpole-balance_dreamer_s0
     python benchmarks/cartpole_reward_terms.py runs/swap/cartpole-balance_dmwm_ac_s2 --collected 25
     python benchmarks/cartpole_reward_terms.py RUN_DIR --episodes 10 --exploration-noise 0.3
     python benchmarks/cartpole_reward_terms.py RUN_DIR --exploration-noise 0.3 --posterior-mean
+    python benchmarks/cartpole_reward_terms.py RUN_DIR --episodes 10 --checkpoint best
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
 
 from torchrl_dmwm.evaluation.episodes import episode_returns  # noqa: E402
 from torchrl_dmwm.evaluation.runs import (  # noqa: E402
+    BEST_CHECKPOINT_FILE,
     CHECKPOINT_FILE,
     HELD_OUT_SEED_OFFSET,
     checkpoint_planner,
@@ -61,9 +65,15 @@ def reward_factors(observation: torch.Tensor, action: torch.Tensor) -> dict[str,
     return {name: torch.as_tensor(value) for name, value in factors.items()}
 
 
-def _checkpoint(run_dir: str) -> dict:
-    """The run's last checkpoint; a ValueError unless it is a state cartpole run."""
-    checkpoint = torch.load(f"{run_dir}/{CHECKPOINT_FILE}", map_location="cpu", weights_only=False)
+CHECKPOINT_FILES = {"last": CHECKPOINT_FILE, "best": BEST_CHECKPOINT_FILE}
+
+
+def _checkpoint(run_dir: str, which: str = "last") -> dict:
+    """The run's ``last`` or ``best`` checkpoint; a ValueError unless it is a state cartpole run."""
+    path = Path(run_dir) / CHECKPOINT_FILES[which]
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir}: no {CHECKPOINT_FILES[which]} (--checkpoint {which}).")
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     env_info = checkpoint["env"]
     if not env_info["name"].startswith("cartpole-") or env_info.get("from_pixels"):
         raise ValueError(f"{run_dir}: needs a state cartpole run, got {env_info['name']}.")
@@ -93,13 +103,16 @@ def analyse(
     episodes: int,
     exploration_noise: float | None = None,
     sample_posterior: bool | None = None,
+    which: str = "last",
 ) -> dict:
-    """Plays ``episodes`` held-out episodes of the run's last checkpoint; returns the means.
+    """Plays ``episodes`` held-out episodes of the run's ``which`` checkpoint; returns the means.
 
     Deterministic, or with ``exploration_noise`` the exploration policy at that noise, acting
     from a posterior sample or mean as ``sample_posterior`` says (``None``: as the run did).
+    ``which`` is ``"last"`` (``last.pt``) or ``"best"`` (``best.pt``); the row's ``env_steps``
+    says when that agent was saved.
     """
-    checkpoint = _checkpoint(run_dir)
+    checkpoint = _checkpoint(run_dir, which)
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
     if exploration_noise is not None:  # the exploration policy's samples
         torch.manual_seed(seed)
@@ -111,7 +124,10 @@ def analyse(
         exploration_noise=exploration_noise,
         sample_posterior=sample_posterior,
     )
-    row = {"return": episode_returns(played).mean().item()}
+    row = {
+        "return": episode_returns(played).mean().item(),
+        "env_steps": checkpoint["counters"]["env_steps"],
+    }
     mask = played["mask"]
     first = torch.zeros_like(mask)
     first[:, 0] = True
@@ -175,20 +191,29 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="with --exploration-noise: act from the posterior mean, not a sample",
     )
+    parser.add_argument(
+        "--checkpoint",
+        choices=tuple(CHECKPOINT_FILES),
+        default="last",
+        help="play checkpoints/last.pt (default) or best.pt, the agent at the best evaluation",
+    )
     args = parser.parse_args(argv)
     if args.posterior_mean and args.exploration_noise is None:
         parser.error("--posterior-mean needs --exploration-noise")
+    if args.collected is not None and args.checkpoint != "last":
+        parser.error("--collected reads the run's replay, not a checkpoint's agent")
     columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95", "falls / ep.")
     print("| run | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")
     for run_dir in args.runs:
         if args.collected is None:
             sample = False if args.posterior_mean else None
-            row = analyse(run_dir, args.episodes, args.exploration_noise, sample)
+            row = analyse(run_dir, args.episodes, args.exploration_noise, sample, args.checkpoint)
         else:
             row = analyse_collected(run_dir, args.collected)
         cells = [f"{row['return']:.1f}", *(f"{row[c]:.3f}" for c in columns[1:])]
-        print(f"| {run_dir} | " + " | ".join(cells) + " |")
+        name = run_dir if args.checkpoint == "last" else f"{run_dir} (best.pt, {row['env_steps']})"
+        print(f"| {name} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

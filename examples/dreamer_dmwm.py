@@ -10,7 +10,8 @@ Reads top to bottom as Algorithm 1: seed episodes with random actions, then repe
 steps on System 1, System 2, the actor-critic in imagination and the S2 -> S1 feedback, each
 with its own optimiser; collect one episode with the exploration policy; evaluate every N
 episodes }. Everything reusable comes from ``torchrl_dmwm`` and TorchRL; the run directory holds
-``config.yaml``, ``logs/`` (TorchRL logger), ``checkpoints/last.pt``, ``replay/`` (memory-mapped
+``config.yaml``, ``logs/`` (TorchRL logger), ``checkpoints/last.pt`` (everything a resume needs),
+``checkpoints/best.pt`` (the agent at the run's best evaluation), ``replay/`` (memory-mapped
 replay buffer), ``summary.json`` and ``eval_return.png``.
 
 ``algo=dmwm_gd`` (Algorithm 2) trains exactly as DMWM-AC but acts, in the real env and in
@@ -25,6 +26,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (torchrl.envs does)
 
+import copy  # noqa: E402
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import json  # noqa: E402
@@ -72,6 +74,7 @@ from torchrl_dmwm.run_logs import purge_tensorboard_after, set_aside_rows_after 
 register_configs()
 
 CHECKPOINT = "checkpoints/last.pt"
+BEST_CHECKPOINT = "checkpoints/best.pt"
 ALGOS = ("dmwm_ac", "dreamer", "dmwm_gd")
 TRAJ_KEY = ("collector", "traj_ids")
 REPLAY_KEYS = ["action", "is_init", TRAJ_KEY]
@@ -424,31 +427,90 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
     return metrics, episodes
 
 
+def save_atomic(state: dict, path: Path) -> None:
+    """``torch.save`` to a temporary file, then rename it to ``path``.
+
+    A crash mid-write never leaves a broken checkpoint.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def checkpoint_env_info(cfg) -> dict:
+    """The env a checkpoint's agent acts in (``torchrl_dmwm.evaluation.checkpoint_env``)."""
+    return {
+        "name": cfg.env,
+        "from_pixels": cfg.obs == "pixels",
+        "action_repeat": cfg.action_repeat,
+        "image_size": cfg.image_size,
+        "max_episode_steps": cfg.max_episode_steps,
+    }
+
+
+def best_policy_state(cfg, agent, counters, result: dict) -> dict:
+    """The content of ``checkpoints/best.pt``: a copy of the agent as it was evaluated.
+
+    It loads like ``last.pt`` for acting (``DMWMAgent.from_checkpoint``, the evaluation tools),
+    holds no optimiser or replay state, and is not a run to resume.
+    """
+    return {
+        "agent": copy.deepcopy(agent.checkpoint()),
+        "env": checkpoint_env_info(cfg),
+        "counters": dict(counters),
+        "eval": {k: result[k] for k in ("env_steps", "episodes", "return_mean", "return_std")},
+        "config": OmegaConf.to_container(cfg, resolve=True),
+    }
+
+
+def restore_best_checkpoint(run_dir: Path, best: dict | None, env_steps: int) -> None:
+    """On resume, make ``best.pt`` the best of the history ``last.pt`` holds.
+
+    A ``best.pt`` written after that checkpoint (the run was killed between an evaluation and
+    its checkpoint) is from steps the resumed run discards: it is set aside as
+    ``best_after_checkpoint_<env_steps>.pt``, not lost, and the checkpoint's own best written.
+    """
+    path = run_dir / BEST_CHECKPOINT
+    if path.exists():
+        on_disk = torch.load(path, map_location="cpu", weights_only=False)
+        if best is None or on_disk["eval"]["env_steps"] != best["eval"]["env_steps"]:
+            aside = path.with_name(f"best_after_checkpoint_{env_steps}.pt")
+            os.replace(path, aside)
+            print(f"resume: {BEST_CHECKPOINT} of a later evaluation moved to {aside}")
+    if best is not None and not path.exists():
+        save_atomic(best, path)
+
+
 def save_checkpoint(
-    run_dir, *, agent, optimizers, counters, eval_history, cfg, replay_buffer, logger, device
+    run_dir,
+    *,
+    agent,
+    optimizers,
+    counters,
+    eval_history,
+    best,
+    cfg,
+    replay_buffer,
+    logger,
+    device,
 ):
     """Refresh the replay buffer's state on disk, then write ``checkpoints/last.pt`` atomically.
 
     The replay data (memmaps) is written in place as it is collected; its small metadata files
     (length, cursor, ...) are also kept in ``last.pt`` and restored from it on resume, so a kill
-    while TorchRL rewrites them leaves the last checkpoint whole.
+    while TorchRL rewrites them leaves the last checkpoint whole. ``best`` (the content of
+    ``best.pt``, or ``None``) goes in too, so a resume restores the best policy of its history.
     """
-    path = run_dir / CHECKPOINT
-    path.parent.mkdir(parents=True, exist_ok=True)
     replay_dir = run_dir / "replay"
     replay_buffer.dumps(replay_dir)
     state = {
         "agent": agent.checkpoint(),
-        "env": {
-            "name": cfg.env,
-            "from_pixels": cfg.obs == "pixels",
-            "action_repeat": cfg.action_repeat,
-            "image_size": cfg.image_size,
-            "max_episode_steps": cfg.max_episode_steps,
-        },
+        "env": checkpoint_env_info(cfg),
         "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
         "counters": dict(counters),
         "eval_history": list(eval_history),
+        "best": best,
         "rng": {
             "torch": torch.get_rng_state(),
             "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
@@ -464,9 +526,7 @@ def save_checkpoint(
             if p.is_file() and p.suffix != ".memmap"
         },
     }
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)  # a crash mid-write never leaves a broken last.pt
+    save_atomic(state, run_dir / CHECKPOINT)
 
 
 def write_summary(run_dir, cfg, counters, eval_history, wall_time):
@@ -657,12 +717,15 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     replay_buffer = build_replay_buffer(cfg, run_dir)
     counters = {"env_steps": 0, "episodes": 0, "updates": 0, "wall_time_s": 0.0}
     eval_history: list[dict] = []
+    best = None  # best.pt's content: the agent at the best evaluation so far
     if state is not None:  # resume: networks, optimisers, counters, RNG, replay data
         agent.load_state_dict(DMWMAgent.from_checkpoint(state["agent"]).state_dict())
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
         counters.update(state["counters"])
         eval_history = list(state["eval_history"])
+        best = state.get("best")  # checkpoints of earlier versions hold none
+        restore_best_checkpoint(run_dir, best, counters["env_steps"])
         torch.set_rng_state(state["rng"]["torch"])
         if device.type == "cuda" and state["rng"].get("cuda") is not None:
             torch.cuda.set_rng_state(state["rng"]["cuda"], device)
@@ -723,8 +786,12 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         return metrics
 
     def record_eval() -> None:
+        nonlocal best
         result, episodes = evaluate(cfg, agent, eval_policy, eval_env, frames_per_episode)
         result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
+        if all(result["return_mean"] > e["return_mean"] for e in eval_history):
+            best = best_policy_state(cfg, agent, counters, result)
+            save_atomic(best, run_dir / BEST_CHECKPOINT)
         eval_history.append(result)
         log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
         log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
@@ -742,6 +809,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             optimizers=optimizers,
             counters=counters,
             eval_history=eval_history,
+            best=best,
             cfg=cfg,
             replay_buffer=replay_buffer,
             logger=logger,

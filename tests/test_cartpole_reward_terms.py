@@ -1,5 +1,7 @@
 """benchmarks/cartpole_reward_terms.py: DMC's cartpole reward factors of a run's episodes."""
 
+import shutil
+
 import pytest
 import torch
 
@@ -71,3 +73,35 @@ def test_posterior_mean_needs_exploration_noise(tiny_run_dir):
 def test_collected_and_exploration_noise_are_exclusive(tiny_run_dir):
     with pytest.raises(SystemExit):
         main([str(tiny_run_dir), "--collected", "1", "--exploration-noise", "0.3"])
+
+
+def test_best_checkpoint_plays_the_agent_of_best_pt(tiny_run_dir, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run_dir / "checkpoints", run_dir / "checkpoints")
+    best = torch.load(run_dir / "checkpoints" / "best.pt", weights_only=False)
+    last = analyse(str(run_dir), 1)
+    row = analyse(str(run_dir), 1, which="best")
+    assert row["env_steps"] == best["counters"]["env_steps"]
+    # another agent in best.pt, the last checkpoint's otherwise: its episodes, not last.pt's
+    agent = best["agent"]["state_dict"]
+    for name, tensor in agent.items():
+        if name.startswith("actor.") and tensor.is_floating_point():
+            agent[name] = torch.zeros_like(tensor)
+    best["counters"] = {**best["counters"], "env_steps": 7}
+    torch.save(best, run_dir / "checkpoints" / "best.pt")
+    zeroed = analyse(str(run_dir), 1, which="best")
+    assert zeroed["env_steps"] == 7 and zeroed["return"] != last["return"]
+    assert analyse(str(run_dir), 1) == last
+
+
+def test_best_checkpoint_missing_is_named(tiny_run_dir, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run_dir / "checkpoints", run_dir / "checkpoints")
+    (run_dir / "checkpoints" / "best.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="no checkpoints/best.pt"):
+        analyse(str(run_dir), 1, which="best")
+
+
+def test_collected_reads_no_checkpoint_agent(tiny_run_dir):
+    with pytest.raises(SystemExit):
+        main([str(tiny_run_dir), "--collected", "1", "--checkpoint", "best"])

@@ -121,8 +121,23 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     assert distribution == ("trunc_normal" if algo == "dreamer" else "tanh_normal")
     rebuilt = DMWMAgent.from_checkpoint(run_dir / "checkpoints" / "last.pt")
     assert isinstance(rebuilt.actor.module[0].module, TruncatedNormalParams) == (algo == "dreamer")
+    # best.pt: the agent of the best evaluation, also kept in last.pt for a resume
+    best_path = run_dir / "checkpoints" / "best.pt"
+    best = torch.load(best_path, weights_only=False)
+    returns = [e["return_mean"] for e in summary["eval_history"]]
+    best_eval = summary["eval_history"][returns.index(max(returns))]
+    assert best["eval"]["return_mean"] == summary["best_return"] == max(returns)
+    assert best["eval"]["env_steps"] == best_eval["env_steps"]
+    assert ckpt["best"]["eval"] == best["eval"] and "optimizers" not in best
+    best_weights, last_weights = best["agent"]["state_dict"], ckpt["agent"]["state_dict"]
+    same = all(torch.equal(best_weights[k], last_weights[k]) for k in last_weights)
+    assert best_weights.keys() == last_weights.keys() and DMWMAgent.from_checkpoint(best_path)
+    assert same == (best_eval["env_steps"] == summary["env_steps"])
     if algo == "dreamer":
         return
+    # as if the run had been killed after an evaluation wrote best.pt, before its checkpoint
+    later_best = dict(best, eval={**best["eval"], "env_steps": summary["env_steps"] + 10_000})
+    torch.save(later_best, best_path)
     # as if the run had been killed after logging past its last checkpoint
     kl_log = scalars / "kl.csv"
     rows_before = len(kl_log.read_text().splitlines())
@@ -154,6 +169,13 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     assert resumed["env_steps"] > summary["env_steps"]
     assert resumed["replay_transitions"] == summary["replay_transitions"] + 12
     assert len(resumed["eval_history"]) >= len(summary["eval_history"])
+    # the later best.pt set aside, not lost; best.pt is again the best of the run's history
+    aside_best = run_dir / "checkpoints" / f"best_after_checkpoint_{summary['env_steps']}.pt"
+    assert torch.load(aside_best, weights_only=False)["eval"] == later_best["eval"]
+    best = torch.load(best_path, weights_only=False)
+    assert best["eval"]["return_mean"] == max(e["return_mean"] for e in resumed["eval_history"])
+    assert best["eval"]["env_steps"] <= resumed["env_steps"]
+    assert torch.load(ckpt_path, weights_only=False)["best"]["eval"] == best["eval"]
     # the resumed collector's trajectory ids (from 0 again) were shifted past the stored ones
     buffer = script.build_replay_buffer(OmegaConf.create(resumed_config), run_dir)
     buffer.loads(run_dir / "replay")

@@ -104,7 +104,7 @@ class DMWMAgent(nn.Module):
         """Rebuild an agent from :meth:`checkpoint`'s dict or a file holding it.
 
         The file (or the dict loaded from it) is ``torch.save(agent.checkpoint(), path)`` or the
-        training script's ``checkpoints/last.pt`` (the agent under key ``"agent"``).
+        training script's ``checkpoints/last.pt`` or ``best.pt`` (the agent under key ``"agent"``).
 
         Raises:
             ValueError: if the checkpoint was written by an incompatible version, or the file

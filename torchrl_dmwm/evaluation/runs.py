@@ -10,6 +10,8 @@ A run directory, as the example script writes it::
                            # eval_history: [{env_steps, episodes, return_mean, return_std}, ...]
       checkpoints/last.pt  # {"agent": DMWMAgent.checkpoint(), "env": {name, from_pixels,
                            #  action_repeat, image_size, max_episode_steps}, ...}
+      checkpoints/best.pt  # the agent at the best evaluation: {"agent", "env", "config",
+                           #  "counters", "eval": {env_steps, episodes, return_mean, return_std}}
 
 :func:`evaluate_run` adds ``evaluation.json`` and ``evaluation_heatmap.npy`` beside them.
 """
@@ -46,6 +48,7 @@ if TYPE_CHECKING:
     from torchrl_dmwm.agent import DMWMAgent
 
 __all__ = [
+    "BEST_CHECKPOINT_FILE",
     "CHECKPOINT_FILE",
     "EVALUATION_FILE",
     "HEATMAP_FILE",
@@ -61,6 +64,7 @@ __all__ = [
 ]
 
 CHECKPOINT_FILE = Path("checkpoints") / "last.pt"
+BEST_CHECKPOINT_FILE = Path("checkpoints") / "best.pt"
 EVALUATION_FILE = "evaluation.json"
 HEATMAP_FILE = "evaluation_heatmap.npy"
 #: The evaluation env is seeded with ``config seed + HELD_OUT_SEED_OFFSET`` unless told otherwise.
