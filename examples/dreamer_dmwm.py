@@ -67,14 +67,13 @@ from torchrl_dmwm.envs import (  # noqa: E402
     default_action_repeat,
 )
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
+from torchrl_dmwm.evaluation.runs import BEST_CHECKPOINT_FILE, CHECKPOINT_FILE  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
 from torchrl_dmwm.run_logs import purge_tensorboard_after, set_aside_rows_after  # noqa: E402
 
 register_configs()
 
-CHECKPOINT = "checkpoints/last.pt"
-BEST_CHECKPOINT = "checkpoints/best.pt"
 ALGOS = ("dmwm_ac", "dreamer", "dmwm_gd")
 TRAJ_KEY = ("collector", "traj_ids")
 REPLAY_KEYS = ["action", "is_init", TRAJ_KEY]
@@ -471,13 +470,13 @@ def restore_best_checkpoint(run_dir: Path, best: dict | None, env_steps: int) ->
     its checkpoint) is from steps the resumed run discards: it is set aside as
     ``best_after_checkpoint_<env_steps>.pt``, not lost, and the checkpoint's own best written.
     """
-    path = run_dir / BEST_CHECKPOINT
+    path = run_dir / BEST_CHECKPOINT_FILE
     if path.exists():
         on_disk = torch.load(path, map_location="cpu", weights_only=False)
         if best is None or on_disk["eval"]["env_steps"] != best["eval"]["env_steps"]:
             aside = path.with_name(f"best_after_checkpoint_{env_steps}.pt")
             os.replace(path, aside)
-            print(f"resume: {BEST_CHECKPOINT} of a later evaluation moved to {aside}")
+            print(f"resume: {BEST_CHECKPOINT_FILE} of a later evaluation moved to {aside}")
     if best is not None and not path.exists():
         save_atomic(best, path)
 
@@ -526,7 +525,7 @@ def save_checkpoint(
             if p.is_file() and p.suffix != ".memmap"
         },
     }
-    save_atomic(state, run_dir / CHECKPOINT)
+    save_atomic(state, run_dir / CHECKPOINT_FILE)
 
 
 def write_summary(run_dir, cfg, counters, eval_history, wall_time):
@@ -583,8 +582,8 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
     """
     if cfg.resume:
         run_dir = Path(cfg.resume)
-        if not (run_dir / CHECKPOINT).exists():
-            raise FileNotFoundError(f"resume: no {CHECKPOINT} in {run_dir}.")
+        if not (run_dir / CHECKPOINT_FILE).exists():
+            raise FileNotFoundError(f"resume: no {CHECKPOINT_FILE} in {run_dir}.")
         # the checkpoint's config defines the experiment; only the budgets may change
         overrides = {o.split("=")[0]: o for o in HydraConfig.get().overrides.task}
         fixed = [o for key, o in overrides.items() if key not in RESUME_OVERRIDES]
@@ -593,7 +592,7 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
                 f"resume: only {', '.join(RESUME_OVERRIDES[1:])} can be overridden, the run "
                 f"fixes the rest; got {' '.join(fixed)}."
             )
-        state = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=False)
+        state = torch.load(run_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=False)
         # onto the schema: fields added since the checkpoint was written take their defaults
         saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
         saved.resume = str(run_dir)
@@ -608,7 +607,7 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
             )
         return saved, run_dir, state
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    if (run_dir / CHECKPOINT).exists() or (run_dir / "replay").exists():
+    if (run_dir / CHECKPOINT_FILE).exists() or (run_dir / "replay").exists():
         raise FileExistsError(
             f"{run_dir} already holds a run (checkpoints/ or replay/): pick a new hydra.run.dir, "
             f"or continue it with resume={run_dir} if it has a checkpoint."
@@ -791,7 +790,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         result.update(env_steps=counters["env_steps"], episodes=counters["episodes"])
         if all(result["return_mean"] > e["return_mean"] for e in eval_history):
             best = best_policy_state(cfg, agent, counters, result)
-            save_atomic(best, run_dir / BEST_CHECKPOINT)
+            save_atomic(best, run_dir / BEST_CHECKPOINT_FILE)
         eval_history.append(result)
         log({"eval/return": result["return_mean"], "eval/return_std": result["return_std"]})
         log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
