@@ -1,7 +1,9 @@
 """benchmarks/cartpole_reward_terms.py: DMC's cartpole reward factors of a run's episodes."""
 
+import math
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -11,6 +13,7 @@ from benchmarks.cartpole_reward_terms import (
     analyse,
     analyse_collected,
     main,
+    reward_factors,
 )
 
 
@@ -28,6 +31,22 @@ def test_collected_episodes_are_the_ones_the_run_logged(tiny_run_dir):
         assert row["return"] == pytest.approx(sum(kept) / len(kept), rel=1e-5)
         assert all(0.0 <= row[name] <= 1.0 for name in (*FACTORS, "|u| > 0.9", "upright > 0.95"))
         assert row["falls / ep."] >= 0
+
+
+@pytest.mark.parametrize("task", ["swingup", "balance"])
+def test_reward_factors_multiply_to_dmc_reward(task):
+    suite = pytest.importorskip("dm_control.suite")
+    env = suite.load("cartpole", task, task_kwargs={"random": 0})
+    env.reset()
+    generator = np.random.default_rng(0)
+    for _ in range(20):
+        action = generator.uniform(-1, 1, size=1)
+        step = env.step(action)
+        observation = np.concatenate([step.observation["position"], step.observation["velocity"]])
+        factors = reward_factors(torch.tensor(observation)[None], torch.tensor(action)[None])
+        assert math.prod(value.item() for value in factors.values()) == pytest.approx(
+            step.reward, rel=1e-6
+        )
 
 
 def test_falls_count_the_pole_passing_below_horizontal_within_an_episode():
@@ -65,14 +84,22 @@ def test_posterior_mean_plays_the_exploration_policy_from_the_posterior_mean(tin
     assert from_mean["return"] != analyse(str(tiny_run_dir), 1)["return"]  # the actor samples
 
 
-def test_posterior_mean_needs_exploration_noise(tiny_run_dir):
-    with pytest.raises(SystemExit):
-        main([str(tiny_run_dir), "--posterior-mean"])
+def refused(argv, capsys) -> str:
+    """The command-line error ``main(argv)`` exits with (argparse's exit status 2)."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    return capsys.readouterr().err
 
 
-def test_collected_and_exploration_noise_are_exclusive(tiny_run_dir):
-    with pytest.raises(SystemExit):
-        main([str(tiny_run_dir), "--collected", "1", "--exploration-noise", "0.3"])
+def test_posterior_mean_needs_exploration_noise(tiny_run_dir, capsys):
+    error = refused([str(tiny_run_dir), "--posterior-mean"], capsys)
+    assert "--posterior-mean needs --exploration-noise" in error
+
+
+def test_collected_and_exploration_noise_are_exclusive(tiny_run_dir, capsys):
+    error = refused([str(tiny_run_dir), "--collected", "1", "--exploration-noise", "0.3"], capsys)
+    assert "not allowed with argument --collected" in error
 
 
 def test_best_checkpoint_plays_the_agent_of_best_pt(tiny_run_dir, tmp_path):
@@ -102,6 +129,6 @@ def test_best_checkpoint_missing_is_named(tiny_run_dir, tmp_path):
         analyse(str(run_dir), 1, which="best")
 
 
-def test_collected_reads_no_checkpoint_agent(tiny_run_dir):
-    with pytest.raises(SystemExit):
-        main([str(tiny_run_dir), "--collected", "1", "--checkpoint", "best"])
+def test_collected_reads_no_checkpoint_agent(tiny_run_dir, capsys):
+    error = refused([str(tiny_run_dir), "--collected", "1", "--checkpoint", "best"], capsys)
+    assert "--collected reads the run's replay, not a checkpoint's agent" in error

@@ -412,6 +412,16 @@ def test_gym_action_repeat_uses_frame_skip():
     td = env.rollout(10)
     assert td.shape == (5,)
     assert td["next", "truncated"][-1].item()
+    # one agent step = 3 env steps with the action held: rewards summed, the last observation
+    repeated, single = (make_env("gym:Pendulum-v1", action_repeat=k, seed=0) for k in (3, 1))
+    actions = _actions(repeated, 4)
+    _, outs = _run(repeated, actions)
+    _, single_outs = _run(single, [a for a in actions for _ in range(3)])
+    for k, out in enumerate(outs):
+        held = single_outs[3 * k : 3 * k + 3]
+        expected = sum(o["reward"].item() for o in held)
+        assert out["reward"].item() == pytest.approx(expected, rel=1e-5)
+        torch.testing.assert_close(out["observation"], held[-1]["observation"])
 
 
 def test_device_passed_through():

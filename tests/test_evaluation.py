@@ -37,7 +37,7 @@ from torchrl_dmwm.evaluation import (
 from torchrl_dmwm.evaluation.metrics import _spread
 from torchrl_dmwm.evaluation.report import FIGURES, _return_curve, main
 from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint
-from torchrl_dmwm.modules.observation import postprocess_pixels
+from torchrl_dmwm.modules.observation import postprocess_pixels, preprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
@@ -83,7 +83,8 @@ class TestEpisodes:
         assert episodes["mask"].all()
         assert episodes["is_init"][:, 0].all() and not episodes["is_init"][:, 1:].any()
         assert episodes["next", "truncated"][:, -1].all()
-        assert torch.isfinite(episode_returns(episodes)).all()
+        rewards = episodes["next", "reward"].squeeze(-1).sum(-1)
+        torch.testing.assert_close(episode_returns(episodes), rewards)
         # deterministic policy, same env seed: same episodes; the env itself is left unchanged
         env = _env(seed=1)
         policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
@@ -98,6 +99,15 @@ class TestEpisodes:
         assert stacked.batch_size == (2, 5)
         assert stacked["mask"].sum(-1).tolist() == [3, 5]
         assert stacked["x"][0, 3:].abs().sum() == 0
+        # padded steps do not count towards the return, whatever reward they hold
+        padded = TensorDict(
+            {
+                ("next", "reward"): torch.tensor([[[1.0], [2.0], [100.0]], [[3.0], [4.0], [5.0]]]),
+                "mask": torch.tensor([[True, True, False], [True, True, True]]),
+            },
+            [2, 3],
+        )
+        assert episode_returns(padded).tolist() == [3.0, 12.0]
 
 
 class TestMetrics:
@@ -203,11 +213,14 @@ class TestMetrics:
             [n, steps],
         )
         out = open_loop_error(wm, episodes, context=2, horizon=4)
-        assert out["obs_mse"].shape == (4,) and torch.isfinite(out["obs_mse"]).all()
+        # errors in the decoder's [-0.5, 0.5) space: against raw 0-255 pixels they would be ~1e4
+        assert out["obs_mse"].shape == (4,) and (out["obs_mse"] > 0).all()
+        assert (out["obs_mse"] < 1).all()
         target = observation_target(wm, pixels)
         assert target.dtype == torch.float32 and target.min() >= -0.5 and target.max() < 0.5
-        # noise-free targets: the same pixels give the same targets
-        torch.testing.assert_close(target, observation_target(wm, pixels))
+        # noise-free bit-depth targets: the decoder's training target without its noise
+        torch.testing.assert_close(target, preprocess_pixels(pixels, 5, noise=False))
+        assert torch.equal(target, observation_target(wm, pixels))
 
     def test_posterior_filter_mean_is_deterministic(self, trained):
         agent, episodes = trained
@@ -227,11 +240,27 @@ class TestMetrics:
         assert features.shape[:2] == (3, STEPS) and actions.shape[:2] == (3, STEPS - 1)
         regs = regulariser_satisfaction(agent.linn, features, actions)
         assert sorted(regs) == sorted([f"r{i}" for i in range(1, 15)] + ["mean"])
-        assert all(LOW - 1e-6 <= v <= HIGH + 1e-6 for v in regs.values())
+        linn, training = agent.linn, agent.linn.training
+        with torch.no_grad():  # W = every state, action and chain embedding (435 < 4096)
+            linn.eval()
+            v = linn.embed_state(features)
+            m = linn.embed_action(features[:, :-1], actions)
+            chains = linn.chain(linn.logic_and(v[:, :-1], m))[: DEPTH + 1]
+            w = torch.cat([x.reshape(-1, linn.logic_dim) for x in (v, m, chains)])
+            expected = {k: float(x) for k, x in linn.regularisers(w).items()}
+            global_chain = linn.global_chain(features, actions)
+            linn.train(training)
+        assert w.shape[0] == 3 * STEPS + 3 * (STEPS - 1) * (DEPTH + 2)
+        assert regs == pytest.approx({**expected, "mean": sum(expected.values()) / 14})
+        assert linn.training == training
         small = regulariser_satisfaction(agent.linn, features, actions, max_vectors=16)
-        assert all(math.isfinite(v) for v in small.values())
+        assert small == regulariser_satisfaction(agent.linn, features, actions, max_vectors=16)
+        assert small != regs and small != regulariser_satisfaction(
+            agent.linn, features, actions, max_vectors=16, seed=1
+        )
         chain = global_chain_diagnostic(agent.linn, features, actions)
-        assert LOW <= chain["mean"] <= HIGH and chain["std"] >= 0
+        assert chain["mean"] == pytest.approx(global_chain.mean().item())
+        assert chain["std"] == pytest.approx(global_chain.std(unbiased=False).item())
 
     def test_logic_discrimination(self, trained):
         class StepScorer(torch.nn.Module):
@@ -281,7 +310,12 @@ class TestMetrics:
             logic_discrimination(StepScorer(), features, actions, mismatch="episode")
         agent, episodes = trained
         real = logic_discrimination(agent.linn, *posterior_transitions(agent.world_model, episodes))
-        assert 0.0 <= real["auc"] <= 1.0 and LOW <= real["true"] <= HIGH
+        features_real, actions_real = posterior_transitions(agent.world_model, episodes)
+        training = agent.linn.training
+        with torch.no_grad():
+            true = agent.linn.eval().consistency(features_real, actions_real)[:, -1]
+            agent.linn.train(training)
+        assert real["true"] == pytest.approx(true.mean().item())
         with pytest.raises(ValueError, match="N >= 2 trajectories"):
             logic_discrimination(agent.linn, features[:1], actions[:1])
 
@@ -291,6 +325,17 @@ class TestMetrics:
         heatmap = logic_heatmap(agent, episodes, source=source)
         assert heatmap.shape == (DEPTH, DEPTH) and heatmap.dtype == torch.float32
         assert ((heatmap >= LOW) & (heatmap <= HIGH)).all()
+        features, actions = posterior_transitions(agent.world_model, episodes)
+        training = agent.linn.training
+        with torch.no_grad():
+            posterior = agent.linn.eval().interpret(
+                features[:, -(DEPTH + 1) :], actions[:, -DEPTH:]
+            )
+            agent.linn.train(training)
+        if source == "posterior":  # the episodes' last α transitions
+            torch.testing.assert_close(heatmap, posterior)
+        else:  # α imagined steps from posterior starts: other features
+            assert not torch.allclose(heatmap, posterior)
 
 
 def test_window_indices_stay_on_the_episodes_device():
@@ -395,7 +440,8 @@ class TestRuns:
         assert len(result["consistency_by_horizon"]["5"]["per_episode"]) == 2
         assert len(result["open_loop"]["obs_mse"]) == STEPS - 5  # clipped to the episodes
         assert result["params"]["seed"] == 10_000 and result["algo"] == "dmwm_ac"
-        assert 0.0 <= result["logic_discrimination"]["auc"] <= 1.0
+        discrimination = result["logic_discrimination"]
+        assert set(discrimination) == {"auc", "true", "mismatched", "saturated"}
         mtime = (run / EVALUATION_FILE).stat().st_mtime_ns
         cached = evaluate_run(run, **kwargs)
         assert (run / EVALUATION_FILE).stat().st_mtime_ns == mtime

@@ -26,14 +26,18 @@ def agent():
     return DMWMAgent((5,), [-1.0, -1.0], [1.0, 1.0], world_model=sizes, linn=linn)
 
 
-def manual_norm(agent, batch, terms):
+def manual_gradient(agent, batch, terms):
+    """The world model's gradient of the sum of ``terms``, one flat vector (zeros where unused)."""
     loss = feedback_loss(agent, CONFIG, starts=None)
     agent.world_model.zero_grad(set_to_none=True)
     torch.manual_seed(1)
     losses = loss(batch.clone())
     sum(losses[k] for k in terms).backward()
-    grads = [p.grad.flatten() for p in agent.world_model.parameters() if p.grad is not None]
-    return torch.cat(grads).norm().item()
+    grads = [
+        torch.zeros_like(p) if p.grad is None else p.grad for p in agent.world_model.parameters()
+    ]
+    agent.world_model.zero_grad(set_to_none=True)
+    return torch.cat([g.flatten() for g in grads]), losses
 
 
 def test_norms_are_those_of_each_terms_own_backward(agent):
@@ -42,14 +46,20 @@ def test_norms_are_those_of_each_terms_own_backward(agent):
     assert loss.feedback_posterior_weight == loss.feedback_imagination_weight == 1.0
     torch.manual_seed(1)
     stats = gradient_norms(loss, batch.clone())
-    assert stats["s1_norm"] == pytest.approx(manual_norm(agent, batch, S1_TERMS), rel=1e-5)
+    s1, losses = manual_gradient(agent, batch, S1_TERMS)
+    assert stats["s1_norm"] == pytest.approx(s1.norm().item(), rel=1e-5)
     for term in ("loss_feedback_posterior", "loss_feedback_imagination"):
-        assert stats[f"{term}_norm"] == pytest.approx(manual_norm(agent, batch, (term,)), rel=1e-5)
+        grad, _ = manual_gradient(agent, batch, (term,))
+        assert stats[f"{term}_norm"] == pytest.approx(grad.norm().item(), rel=1e-5)
         assert stats[f"{term}_ratio"] == pytest.approx(stats[f"{term}_norm"] / stats["s1_norm"])
-        assert -1.0 <= stats[f"{term}_cosine"] <= 1.0
+        cosine = torch.nn.functional.cosine_similarity(grad, s1, dim=0).item()
+        assert stats[f"{term}_cosine"] == pytest.approx(cosine, abs=1e-5)
+        assert stats[f"{term}_loss"] == pytest.approx(losses[term].item(), rel=1e-6)
     ceiling = torch.sigmoid(torch.tensor(1.0)).item()
     assert stats["ceiling"] == pytest.approx(ceiling)
-    assert 1 - ceiling <= stats["consistency_posterior"] <= ceiling
+    assert stats["consistency_posterior"] == pytest.approx(
+        losses["consistency_posterior"].item(), rel=1e-6
+    )
 
 
 def test_no_gradient_is_kept_on_the_parameters(agent):

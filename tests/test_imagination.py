@@ -12,6 +12,7 @@ from torchrl_dmwm.envs import DMWMImaginationEnv, LogicConsistency, decode_imagi
 from torchrl_dmwm.envs.fused_consistency import FusedConsistency
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
 from torchrl_dmwm.modules.logic import LINN
+from torchrl_dmwm.modules.observation import postprocess_pixels
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 STATE, BELIEF, ACTION = 4, 16, 2
@@ -482,8 +483,19 @@ def test_decode_vector_observations():
     wm = make_world_model()
     env = DMWMImaginationEnv(wm)
     data = env.rollout(4, auto_reset=False, tensordict=env.reset(make_starts(3)))
-    assert env.decode(data).shape == (3, 4, 5)
-    assert decode_imagination(wm, data, include_start=True).shape == (3, 5, 5)
+    decoded = env.decode(data)
+    assert decoded.shape == (3, 4, 5)
+    with torch.no_grad():  # the decoder on each step's next latents
+        torch.testing.assert_close(
+            decoded, wm.decoder(data["next", "state"], data["next", "belief"])
+        )
+        start = wm.decoder(data["state"][:, 0], data["belief"][:, 0])
+    full = decode_imagination(wm, data, include_start=True)
+    assert full.shape == (3, 5, 5)
+    torch.testing.assert_close(full[:, 0], start)
+    torch.testing.assert_close(full[:, 1:], decoded)
+    # chunks are put back in order (equal up to the GEMM's batch-size rounding)
+    torch.testing.assert_close(decode_imagination(wm, data, chunk=5), decoded)
 
 
 @pytest.mark.pixels
@@ -501,7 +513,12 @@ def test_decode_pixels_to_uint8_frames():
     data = env.rollout(3, auto_reset=False, tensordict=env.reset(make_starts(2)))
     frames = env.decode(data)
     assert frames.dtype == torch.uint8 and frames.shape == (2, 3, 3, 64, 64)
-    assert decode_imagination(wm, data, include_start=True, chunk=2).shape == (2, 4, 3, 64, 64)
+    with torch.no_grad():  # the decoder's [-0.5, 0.5] output mapped back to bit-depth pixels
+        decoded = wm.decoder(data["next", "state"], data["next", "belief"])
+    assert torch.equal(frames, postprocess_pixels(decoded, wm.bit_depth))
+    full = decode_imagination(wm, data, include_start=True, chunk=2)
+    assert full.shape == (2, 4, 3, 64, 64)
+    assert torch.equal(full[:, 1:], frames)
     # decode=True writes the frames at every step, as the real env's "pixels"
     video_env = DMWMImaginationEnv(wm, decode=True)
     check_env_specs(video_env, tensordict=make_starts(2))

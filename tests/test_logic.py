@@ -424,13 +424,12 @@ def test_synthetic_system_negatives_separate_true_transitions():
     assert train_on_system(negatives=2, cross="lowrank") > 0.8
 
 
-def test_synthetic_system_without_negatives_runs():
-    # Paper default (no negatives): only the regularisers resist the IMPLY ≡ T collapse; the AUC
-    # is reported, not asserted. Measured after 300 steps, seeds 0-4: lowrank .500-.512,
-    # bilinear .499-.503, none .497-.504, i.e. chance; this quick run uses 100 steps.
+def test_synthetic_system_without_negatives_collapses_to_chance():
+    # Paper default (no negatives): only the regularisers resist the IMPLY ≡ T collapse, and they
+    # do not (why the cpu presets train with negatives). Measured after 300 steps, seeds 0-4:
+    # lowrank .500-.512, bilinear .499-.503, none .497-.504; after this run's 100 steps .501.
     value = train_on_system(negatives=0, cross="lowrank", steps=100)
-    print(f"AUC without negatives: {value:.3f}")
-    assert 0.0 <= value <= 1.0
+    assert abs(value - 0.5) < 0.05, f"AUC without negatives: {value:.3f}"
 
 
 @pytest.mark.slow
@@ -465,7 +464,16 @@ def test_interpret():
     t = 9 - 1 - 4 + 2  # third position of the window
     c = linn.compose(features[:, t], actions[:, t])
     strength = linn.sim(linn.logic_imply(c, linn.embed_state(features[:, -1])), linn.true_vector)
-    torch.testing.assert_close(linn.interpret(features, actions)[2, 2], strength.mean())
+    heat = linn.interpret(features, actions)
+    torch.testing.assert_close(heat[2, 2], strength.mean())
+    # Off the diagonal, row j indexes the action (and its state), column i the state alone.
+    p = 9 - 1 - 4
+    pair = linn.logic_and(
+        linn.embed_state(features[:, p + 2]), linn.embed_action(features[:, p], actions[:, p])
+    )
+    strength = linn.sim(linn.logic_imply(pair, linn.embed_state(features[:, -1])), linn.true_vector)
+    torch.testing.assert_close(heat[0, 2], strength.mean())
+    assert not torch.allclose(heat[0, 2], heat[2, 0])
     with pytest.raises(ValueError, match="T >= depth"):
         linn.interpret(features[:, :4], actions[:, :4])
 

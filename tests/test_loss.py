@@ -92,8 +92,13 @@ class TestKeys:
         batch["next", "extra", "true_reward"] = batch["next", "reward"]
         with pytest.raises(KeyError, match="true_reward"):
             loss(batch.exclude(("next", "extra")))
-        out = loss(batch)
-        assert torch.isfinite(out["loss_model_reward"])
+        torch.manual_seed(0)
+        same = loss(batch)["loss_model_reward"]
+        # the remapped entry is the one read: shifting it (not "reward") moves the loss
+        batch["next", "extra", "true_reward"] = batch["next", "reward"] + 100.0
+        torch.manual_seed(0)
+        shifted = loss(batch)["loss_model_reward"]
+        assert torch.isfinite(same) and shifted > same + 1000
         with pytest.raises(ValueError, match="not an accepted tensordict key"):
             loss.set_keys(not_a_key="x")
 
