@@ -61,6 +61,7 @@ from torchrl_dmwm import (  # noqa: E402
     make_env,
     make_policy,
 )
+from torchrl_dmwm.agent import read_checkpoint  # noqa: E402
 from torchrl_dmwm.envs import (  # noqa: E402
     DMWMImaginationEnv,
     LogicConsistency,
@@ -75,6 +76,7 @@ from torchrl_dmwm.run_logs import purge_tensorboard_after, set_aside_rows_after 
 register_configs()
 
 ALGOS = ("dmwm_ac", "dreamer", "dmwm_gd")
+COLLECTORS = ("sync", "multi_async")
 TRAJ_KEY = ("collector", "traj_ids")
 REPLAY_KEYS = ["action", "is_init", TRAJ_KEY]
 NEXT_KEYS = ["reward", "done", "terminated", "truncated"]
@@ -571,6 +573,34 @@ def write_summary(run_dir, cfg, counters, eval_history, wall_time):
 
 
 RESUME_OVERRIDES = ("resume", "total_env_steps", "max_updates", "progress", "device")
+RESUME_STATE = ("agent", "optimizers", "counters", "eval_history", "rng", "config")
+
+
+def check_replay_on_disk(replay_dir: Path, metadata: dict[str, bytes]) -> None:
+    """Refuse a checkpoint whose replay metadata does not describe the data in ``replay_dir``.
+
+    Every storage ``meta.json`` of the checkpoint lists its tensors' shapes and dtypes; each
+    tensor's ``.memmap`` file must be on disk with that many bytes. Checked before anything is
+    written, so a ``last.pt`` of another run (another task, obs mode or replay size) is refused
+    with the replay data, logs and config untouched.
+    """
+    for name, content in metadata.items():
+        if Path(name).name != "meta.json":
+            continue
+        for key, entry in json.loads(content).items():
+            if not (isinstance(entry, dict) and "shape" in entry and "dtype" in entry):
+                continue  # a nested TensorDict: its own meta.json lists its tensors
+            memmap = replay_dir / Path(name).parent / f"{key}.memmap"
+            dtype = getattr(torch, entry["dtype"].removeprefix("torch."))
+            expected = math.prod(entry["shape"]) * dtype.itemsize
+            found = memmap.stat().st_size if memmap.is_file() else None
+            if found != expected:
+                raise ValueError(
+                    f"resume: the checkpoint's replay holds {key!r} of shape {entry['shape']} "
+                    f"({entry['dtype']}, {expected} bytes), but {memmap} "
+                    f"{'is missing' if found is None else f'has {found} bytes'}: the checkpoint "
+                    f"is not this run's (another task, obs mode or replay size?)."
+                )
 
 
 def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
@@ -578,7 +608,9 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
 
     Raises:
         FileExistsError: a fresh run into a dir that already holds a run.
-        ValueError: on resume, an override other than the budgets, or a budget already spent.
+        FileNotFoundError: on resume, no checkpoint or no replay directory.
+        ValueError: on resume, an override other than the budgets, a budget already spent, or
+            a checkpoint that is not a training checkpoint of this run.
     """
     if cfg.resume:
         run_dir = Path(cfg.resume)
@@ -592,7 +624,17 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
                 f"resume: only {', '.join(RESUME_OVERRIDES[1:])} can be overridden, the run "
                 f"fixes the rest; got {' '.join(fixed)}."
             )
-        state = torch.load(run_dir / CHECKPOINT_FILE, map_location="cpu", weights_only=False)
+        state = read_checkpoint(run_dir / CHECKPOINT_FILE)
+        if missing := [k for k in RESUME_STATE if k not in state]:
+            raise ValueError(
+                f"resume: {run_dir / CHECKPOINT_FILE} has no {', '.join(missing)}: not a "
+                f"training checkpoint of this script (best.pt holds an agent only)."
+            )
+        if not (run_dir / "replay").is_dir():
+            raise FileNotFoundError(
+                f"resume: {run_dir} has no replay/ directory to reattach the replay buffer from."
+            )
+        check_replay_on_disk(run_dir / "replay", state.get("replay_metadata", {}))
         # onto the schema: fields added since the checkpoint was written take their defaults
         saved = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
         saved.resume = str(run_dir)
@@ -625,9 +667,26 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     if cfg.video and cfg.obs != "pixels":
         raise ValueError("video=true needs obs=pixels (the videos show decoded frames).")
     positive = ("collect_interval", "batch_size", "batch_length", "eval_every", "eval_episodes")
-    positive += ("checkpoint_every", "num_workers")
+    positive += ("checkpoint_every", "num_workers", "replay_size")
     if bad := [f"{k}={cfg[k]}" for k in positive if cfg[k] < 1]:
         raise ValueError(f"{', '.join(bad)}: must be >= 1 ({', '.join(positive)}).")
+    if cfg.collector not in COLLECTORS:
+        raise ValueError(
+            f"collector must be one of {', '.join(COLLECTORS)}, got {cfg.collector!r}."
+        )
+    if not (cfg.grad_clip > 0 and math.isfinite(cfg.grad_clip)):
+        raise ValueError(
+            f"grad_clip={cfg.grad_clip}: must be a finite max norm > 0 (a norm <= 0 would zero "
+            f"or flip every gradient)."
+        )
+    if not cfg.exploration_noise >= 0:
+        raise ValueError(f"exploration_noise={cfg.exploration_noise}: must be >= 0.")
+    gamma, lmbda = cfg.actor_critic.gamma, cfg.actor_critic.lmbda
+    if not (0 < gamma <= 1 and 0 <= lmbda <= 1):
+        raise ValueError(
+            f"actor_critic.gamma={gamma}, actor_critic.lmbda={lmbda}: need 0 < gamma <= 1 and "
+            f"0 <= lmbda <= 1."
+        )
     if cfg.seed_episodes < 0 or cfg.pretrain_updates < 0:
         raise ValueError(
             f"seed_episodes={cfg.seed_episodes}, pretrain_updates={cfg.pretrain_updates}: "
@@ -659,7 +718,6 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             "updates will be slower than in fp32.",
             stacklevel=2,
         )
-    OmegaConf.save(cfg, run_dir / "config.yaml")
     seed_everything(cfg.seed)
 
     # Environments and networks.
@@ -738,6 +796,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         logs = run_dir / "logs"
         if cfg.logger == "csv" and (aside := set_aside_rows_after(logs, counters["env_steps"])):
             print(f"resume: csv rows logged after the checkpoint moved to {aside}")
+    OmegaConf.save(cfg, run_dir / "config.yaml")  # once the run is built (and its state restored)
 
     logger = build_logger(cfg, run_dir, state.get("logger") if state is not None else None)
     if state is not None and cfg.logger == "tensorboard":

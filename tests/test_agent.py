@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from torchrl_dmwm.agent import DMWMAgent
+from torchrl_dmwm.agent import DMWMAgent, read_checkpoint
 
 SIZES = {
     "world_model": {"belief_dim": 16, "state_dim": 4, "hidden_dim": 16, "embedding_dim": 16},
@@ -44,3 +44,39 @@ def test_a_file_without_an_agent_or_of_another_version_is_refused(agent, tmp_pat
     old = {**agent.checkpoint(), "version": 0}
     with pytest.raises(ValueError, match="version 0 is not supported"):
         DMWMAgent.from_checkpoint(old)
+
+
+def test_files_that_are_no_checkpoint_are_named(tmp_path):
+    with pytest.raises(FileNotFoundError, match="is a directory.*checkpoints/last.pt"):
+        DMWMAgent.from_checkpoint(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no checkpoint file"):
+        DMWMAgent.from_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "config.yaml").write_text("seed: 0\n")
+    with pytest.raises(ValueError, match="config.yaml is not a readable checkpoint"):
+        DMWMAgent.from_checkpoint(tmp_path / "config.yaml")
+    torch.save([1, 2], tmp_path / "list.pt")
+    with pytest.raises(ValueError, match="list.pt holds a list, not a checkpoint dict"):
+        read_checkpoint(tmp_path / "list.pt")
+    torch.save({"agent": agent_checkpoint()}, tmp_path / "last.pt")
+    (tmp_path / "truncated.pt").write_bytes((tmp_path / "last.pt").read_bytes()[:200])
+    with pytest.raises(ValueError, match="truncated.pt is not a readable checkpoint"):
+        read_checkpoint(tmp_path / "truncated.pt")
+
+
+def agent_checkpoint() -> dict:
+    return DMWMAgent((5,), [-2.0], [2.0], **SIZES).checkpoint()
+
+
+@pytest.mark.parametrize(
+    ("low", "high", "message"),
+    [
+        ([], [], "same length >= 1, got 0 and 0"),
+        ([-1.0], [1.0, 1.0], "same length >= 1, got 1 and 2"),
+        ([1.0], [-1.0], "finite with low < high"),
+        ([float("nan")], [1.0], "finite with low < high"),
+        ([-float("inf")], [1.0], "finite with low < high"),
+    ],
+)
+def test_bad_action_bounds_are_refused(low, high, message):
+    with pytest.raises(ValueError, match=message):
+        DMWMAgent((5,), low, high, **SIZES)

@@ -322,6 +322,38 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
     assert all(p.read_bytes() == content for p, content in written.items())
 
 
+def test_a_resume_from_a_checkpoint_that_is_not_the_runs_is_refused_untouched(tmp_path):
+    run_dir = tmp_path / "run"
+    run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
+    last = run_dir / "checkpoints" / "last.pt"
+    kept = [run_dir / "config.yaml", last, *sorted((run_dir / "replay").rglob("*.*"))]
+    written = {p: p.read_bytes() for p in kept}
+
+    def refused(message: str) -> None:
+        stderr = run_failing([f"resume={run_dir}", "max_updates=3"], tmp_path)
+        assert message in stderr, stderr[-2000:]
+        unchanged = [p for p in kept if p != last and p.exists()]
+        assert unchanged and all(p.read_bytes() == written[p] for p in unchanged)
+
+    # another run's replay: its metadata describes 7-dim observations, the memmaps hold 5
+    state = torch.load(last, weights_only=False)
+    meta = json.loads(state["replay_metadata"]["storage/next/meta.json"])
+    meta["observation"]["shape"][-1] = 7
+    other = {**state, "replay_metadata": {**state["replay_metadata"]}}
+    other["replay_metadata"]["storage/next/meta.json"] = json.dumps(meta).encode()
+    torch.save(other, last)
+    refused("replay holds 'observation' of shape [1000, 7]")
+    refused("the checkpoint is not this run's")
+    # best.pt (an agent, no optimiser or replay state) in last.pt's place
+    torch.save(torch.load(run_dir / "checkpoints" / "best.pt", weights_only=False), last)
+    refused("has no optimizers, eval_history, rng: not a training checkpoint")
+    last.write_bytes(written[last][:100])
+    refused("last.pt is not a readable checkpoint")
+    last.write_bytes(written[last])
+    (run_dir / "replay").rename(tmp_path / "replay_aside")
+    refused("has no replay/ directory")
+
+
 def test_a_non_finite_actor_loss_stops_the_run(tmp_path):
     bad_weight = "actor_critic.entropy_weight=inf"
     stderr = run_failing(
@@ -440,6 +472,11 @@ def test_world_model_weights_and_the_feedback_reach_the_loss(script):
         (["eval_every=0"], "eval_every=0: must be >= 1"),
         (["collect_interval=0", "checkpoint_every=-1"], "collect_interval=0, checkpoint_every=-1"),
         (["batch_length=13"], "batch_length=13 is longer than an episode (12 agent steps)"),
+        (["replay_size=0"], "replay_size=0: must be >= 1"),
+        (["grad_clip=0"], "grad_clip=0.0: must be a finite max norm > 0"),
+        (["exploration_noise=-0.3"], "exploration_noise=-0.3: must be >= 0"),
+        (["collector=async"], "collector must be one of sync, multi_async, got 'async'"),
+        (["actor_critic.gamma=1.5"], "actor_critic.gamma=1.5, actor_critic.lmbda=0.95: need"),
         (["device=gpu0"], "device='gpu0' cannot be used here"),
         pytest.param(
             ["device=cuda"],

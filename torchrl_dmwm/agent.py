@@ -9,6 +9,8 @@ notebook) without the script's configuration system.
 from __future__ import annotations
 
 import copy
+import math
+import pickle
 from pathlib import Path
 
 import torch
@@ -21,6 +23,33 @@ from torchrl_dmwm.modules.logic import LINN
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
 
 CHECKPOINT_VERSION = 1
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load a checkpoint file (``torch.save`` of a dict) onto the CPU, or say why it is not one.
+
+    Raises:
+        FileNotFoundError: no such file; for a directory, the run's ``checkpoints/last.pt`` is
+            suggested.
+        ValueError: the file is not a readable ``torch.save`` file, or holds no dict.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise FileNotFoundError(
+            f"{path} is a directory, not a checkpoint file; a run's is {path}/checkpoints/last.pt."
+        )
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint file {path}.")
+    try:
+        content = torch.load(path, map_location="cpu", weights_only=False)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, OSError) as error:
+        raise ValueError(
+            f"{path} is not a readable checkpoint (truncated, or not written by torch.save): "
+            f"{type(error).__name__}: {error}"
+        ) from error
+    if not isinstance(content, dict):
+        raise ValueError(f"{path} holds a {type(content).__name__}, not a checkpoint dict.")
+    return content
 
 
 class DMWMAgent(nn.Module):
@@ -53,8 +82,18 @@ class DMWMAgent(nn.Module):
         obs_shape = [int(s) for s in obs_shape]
         action_low = [float(x) for x in torch.as_tensor(action_low).flatten()]
         action_high = [float(x) for x in torch.as_tensor(action_high).flatten()]
-        if len(action_low) != len(action_high):
-            raise ValueError("action_low and action_high must have the same length.")
+        if len(action_low) != len(action_high) or not action_low:
+            raise ValueError(
+                f"action_low and action_high must have the same length >= 1, got "
+                f"{len(action_low)} and {len(action_high)}."
+            )
+        if not all(math.isfinite(x) for x in action_low + action_high) or any(
+            lo >= hi for lo, hi in zip(action_low, action_high, strict=True)
+        ):
+            raise ValueError(
+                f"the action bounds must be finite with low < high, got low {action_low}, "
+                f"high {action_high}."
+            )
         self.init_kwargs = copy.deepcopy(
             {
                 "obs_shape": obs_shape,
@@ -107,15 +146,17 @@ class DMWMAgent(nn.Module):
         training script's ``checkpoints/last.pt`` or ``best.pt`` (the agent under key ``"agent"``).
 
         Raises:
+            FileNotFoundError: no such file (see :func:`read_checkpoint`).
             ValueError: if the checkpoint was written by an incompatible version, or the file
-                holds no agent.
+                is no checkpoint or holds no agent.
         """
         source = "the checkpoint dict"
         if not isinstance(checkpoint, dict):
             source = checkpoint
-            checkpoint = torch.load(source, map_location="cpu", weights_only=False)
-            checkpoint = checkpoint if isinstance(checkpoint, dict) else {}
+            checkpoint = read_checkpoint(source)
         checkpoint = checkpoint.get("agent", checkpoint)
+        if not isinstance(checkpoint, dict):
+            raise ValueError(f"{source} holds no DMWMAgent checkpoint.")
         if "init_kwargs" not in checkpoint:
             raise ValueError(f"{source} holds no DMWMAgent checkpoint.")
         if checkpoint.get("version") != CHECKPOINT_VERSION:
