@@ -499,3 +499,8 @@ def test_bad_inputs_raise_clear_errors():
         make_linn(cross="conv")
     with pytest.raises(ValueError, match="depth must be >= 0"):
         linn.consistency(features, actions, depth=-1)
+    with pytest.raises(ValueError, match="logic_dim=0: LINN's sizes must be >= 1"):
+        make_linn(logic_dim=0)
+    with pytest.raises(ValueError, match="embed_hidden=-1, cross_rank=0"):
+        make_linn(embed_hidden=-1, cross_rank=0)
+    make_linn(cross="none", cross_rank=0)  # the rank is only read by the low-rank cross term

@@ -105,7 +105,8 @@ class TestKeys:
     @pytest.mark.parametrize("name", ["action", "state", "belief", "is_init", "observation"])
     def test_set_keys_refuses_names_the_world_model_fixes(self, name):
         loss, *_ = make_loss()
-        with pytest.raises(ValueError, match=f"'{name}': 'other'.*only reward, terminated can"):
+        match = f"'{name}': 'other'.*only reward, terminated, traj_ids can"
+        with pytest.raises(ValueError, match=match):
             loss.set_keys(**{name: "other"})
         loss.set_keys(**{name: None})  # back to the world model's own name
         assert getattr(loss.tensor_keys, name) == ("observation" if name == "observation" else name)
@@ -341,6 +342,22 @@ class TestBadInput:
         bad["is_init"][0, 2] = True
         with pytest.raises(ValueError, match="episode boundary"):
             loss(bad)
+        # slices of one trajectory each pass; a [T, B] reshape of the sampled slices does not
+        slices = batch[:2].clone()  # 2 slices of 6 steps, flat as the buffer samples them
+        slices["collector", "traj_ids"] = torch.arange(2)[:, None].expand(2, 6)
+        assert torch.isfinite(loss(slices)["loss_model_reco"])
+        mixed = slices.reshape(-1).reshape(3, 4)  # its second row: steps of both slices
+        with pytest.raises(ValueError, match=r"a slice mixes trajectories.*reshape\(B, T\)"):
+            loss(mixed)
+        loss.set_keys(traj_ids="episode")  # the key is the caller's: renamed, the other is not read
+        assert torch.isfinite(
+            loss(mixed.rename_key_(("collector", "traj_ids"), "other"))["loss_model_reco"]
+        )
+        mixed["episode"] = mixed["other"]
+        with pytest.raises(ValueError, match="'episode' changes along its time dim"):
+            loss(mixed)
+        with pytest.raises(ValueError, match="imagination_starts must be >= 1 or None, got 0"):
+            DMWMLoss(loss.world_model, loss.linn, imagination_starts=0)
 
     def test_a_decoder_of_the_wrong_shape_raises(self):
         loss, wm, *_ = make_loss()
@@ -434,6 +451,20 @@ class TestTraining:
         assert moved("encoder") and moved("prior") and moved("decoder") and moved("linn")
         assert not moved("actor")
         assert all(p.grad is None for p in loss.parameters())
+
+    def test_optimizers_refuse_losses_they_cannot_step(self):
+        loss, *_ = make_loss()
+        optim = DMWMOptimizers(loss)
+        with pytest.raises(ValueError, match="no loss term requires grad"):
+            optim.step(loss(make_batch()).detach())
+        other, *_ = make_loss()  # another DMWMLoss: its losses reach none of these parameters
+        with pytest.raises(ValueError, match="the 'model' loss does not depend on this"):
+            optim.step(other(make_batch()))
+        with pytest.raises(TypeError, match="takes the TensorDict a DMWMLoss returns, got dict"):
+            optim.step({"loss_model_reco": torch.ones(())})
+        for clip in (0.0, -1.0, float("inf")):
+            with pytest.raises(ValueError, match="grad_clip must be a finite max norm > 0"):
+                DMWMOptimizers(loss, grad_clip=clip)
 
     @pytest.mark.parametrize(("name", "cls", "lr"), [("sgd", "SGD", 1e-2), ("adam", "Adam", 1e-3)])
     def test_logic_optimizer_choice(self, name, cls, lr):

@@ -116,6 +116,14 @@ class TestGradMPC:
         with pytest.raises(ValueError, match="optimizer must be one of"):
             make_planner(optimizer="newton")
 
+    @pytest.mark.parametrize(
+        "bad",
+        [dict(step_sizes=(0.1, -0.01)), dict(init_std=-1.0), dict(gamma=1.5), dict(gamma=0.0)],
+    )
+    def test_out_of_range_step_sizes_noise_and_discount_raise(self, bad):
+        with pytest.raises(ValueError, match="need step_sizes > 0, init_std >= 0 and 0 < gamma"):
+            make_planner(**bad)
+
     def test_step_size_schedule(self):
         planner, _ = make_planner(optim_steps=40)
         sizes = [planner.step_size(i) for i in range(40)]

@@ -101,3 +101,8 @@ class TestPolicy:
 
         with pytest.raises(ValueError, match="action spec has 3 dims"):
             make_policy(wm, actor, Bounded(-1.0, 1.0, (3,)))
+        # an actor built on other bounds than the env's would never reach the env's range
+        with pytest.raises(
+            ValueError, match=r"the actor acts within \[\[-2.0\], \[2.0\]\].*\[\[-1.0\], \[1.0\]\]"
+        ):
+            make_policy(wm, actor, Bounded(-1.0, 1.0, (1,)))

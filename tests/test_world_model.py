@@ -234,6 +234,32 @@ class TestWorldModel:
             DMWMWorldModel((5,), 2, belief_dim=8, hidden_dim=16)
         with pytest.raises(ValueError, match="64x64"):
             DMWMWorldModel((3, 32, 32), 2)
+        # float64 observations (a gym env without DoubleToFloat) or actions are named
+        for key in (("next", "observation"), "action"):
+            bad = td.clone()
+            bad[key] = bad[key].double()
+            with pytest.raises(
+                TypeError,
+                match=rf"{key[-1] if isinstance(key, tuple) else key}.*float64.*DoubleToFloat",
+            ):
+                wm(bad)
+
+    @pytest.mark.parametrize(
+        ("args", "kwargs", "message"),
+        [
+            (((5,), 0), {}, "action_dim=0"),
+            (((5,), 2), dict(state_dim=0), "state_dim=0"),
+            (((5,), 2), dict(belief_dim=-4, hidden_dim=-4), "belief_dim=-4, hidden_dim=-4"),
+            (((5,), 2), dict(embedding_dim=0), "embedding_dim=0"),
+            (((0,), 2), {}, r"obs_shape must be .* got \(0,\)"),
+            (((3, 64, 64), 2), dict(bit_depth=0), r"bit_depth must be in \[1, 8\]"),
+            (((3, 64, 64), 2), dict(bit_depth=9), r"bit_depth must be in \[1, 8\]"),
+            (((5,), 2), dict(min_std=-1.0), "min_std must be >= 0"),
+        ],
+    )
+    def test_sizes_and_bit_depth_out_of_range_are_refused(self, args, kwargs, message):
+        with pytest.raises(ValueError, match=message):
+            DMWMWorldModel(*args, **kwargs)
 
     def test_prior_step(self):
         wm = DMWMWorldModel((5,), 2, **SIZES)
@@ -295,6 +321,10 @@ class TestActorCritic:
             from torchrl.data import Unbounded
 
             make_actor(Unbounded((2,)))
+        with pytest.raises(ValueError, match="make_actor: depth=4, num_cells=0"):
+            make_actor(spec, num_cells=0)
+        with pytest.raises(ValueError, match="make_value: depth=-1, num_cells=16"):
+            make_value(depth=-1, num_cells=16)
 
     def test_truncated_normal_actor(self):
         torch.manual_seed(0)

@@ -64,6 +64,14 @@ class TruncatedNormalParams(nn.Module):
         return loc.tanh(), 2 * torch.sigmoid(scale / 2) + self.min_std
 
 
+def _check_sizes(owner: str, *, depth: int, num_cells: int) -> None:
+    if depth < 0 or num_cells < 1:
+        raise ValueError(
+            f"{owner}: depth={depth}, num_cells={num_cells}: need depth >= 0 (hidden "
+            f"layers) and num_cells >= 1."
+        )
+
+
 def make_actor(
     action_spec: TensorSpec,
     *,
@@ -100,6 +108,7 @@ def make_actor(
         raise ValueError(
             f"distribution must be one of {ACTOR_DISTRIBUTIONS}, got {distribution!r}."
         )
+    _check_sizes("make_actor", depth=depth, num_cells=num_cells)
     action_dim = action_spec.shape[-1]
     low, high = action_spec.space.low, action_spec.space.high
     if distribution == "trunc_normal":
@@ -139,6 +148,7 @@ def make_value(
     value_key="state_value",
 ) -> ValueOperator:
     """Dreamer-v1 value network ``v(state, belief)`` (3x200 ELU)."""
+    _check_sizes("make_value", depth=depth, num_cells=num_cells)
     mlp = MLP(
         in_features=state_dim + belief_dim,
         out_features=1,

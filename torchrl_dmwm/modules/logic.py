@@ -107,6 +107,12 @@ class LINN(nn.Module):
         super().__init__()
         if depth < 0 or negatives < 0 or reg_samples < 1:
             raise ValueError("depth and negatives must be >= 0 and reg_samples >= 1")
+        sizes = dict(feature_dim=feature_dim, action_dim=action_dim, logic_dim=logic_dim)
+        sizes.update(embed_hidden=embed_hidden, op_hidden=op_hidden)
+        if cross == "lowrank":
+            sizes["cross_rank"] = cross_rank
+        if bad := [f"{name}={value}" for name, value in sizes.items() if value < 1]:
+            raise ValueError(f"{', '.join(bad)}: LINN's sizes must be >= 1")
         if negatives_from not in ("batch", "trajectory"):
             raise ValueError(
                 f"negatives_from must be 'batch' or 'trajectory', got {negatives_from!r}"

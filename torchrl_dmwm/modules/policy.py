@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.data import TensorSpec, Unbounded
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs import TensorDictPrimer
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import AdditiveGaussianModule, MPCPlannerBase
@@ -89,24 +89,36 @@ class _NextBelief(TensorDictModuleBase):
         return tensordict
 
 
-def _check_planner_bounds(actor: nn.Module, action_spec: TensorSpec) -> None:
-    """A planner (``MPCPlannerBase``) must plan within the env's action bounds, not ±1's.
+def _check_action_bounds(actor: nn.Module, action_spec: TensorSpec) -> None:
+    """The actor (or planner) must act within the env's action bounds.
 
     Raises:
-        ValueError: the planner's imagination env has other action bounds than ``action_spec``.
+        ValueError: a planner's imagination env, or an actor's own action spec (a
+            ``ProbabilisticActor``'s, as :func:`make_actor` builds it), has other action bounds
+            than ``action_spec``.
     """
-    if not isinstance(actor, MPCPlannerBase) or not hasattr(action_spec, "space"):
+    if not hasattr(action_spec, "space"):
         return
-    planned = actor.env.action_spec_unbatched.space
+    if isinstance(actor, MPCPlannerBase):
+        acting, what = actor.env.action_spec_unbatched, "the planner's imagination env plans"
+        fix = "build it with DMWMImaginationEnv.from_world_model(world_model, env)"
+    else:
+        acting, what = getattr(actor, "spec", None), "the actor acts"
+        if isinstance(acting, Composite):
+            acting = acting.get("action", None)
+        fix = "build the actor on the env's action spec (make_actor, DMWMAgent.from_env)"
+    if not isinstance(acting, Bounded):
+        return
+    planned = acting.space
     for name in ("low", "high"):
-        wanted = getattr(action_spec.space, name).cpu()
-        bound = torch.broadcast_to(getattr(planned, name).cpu(), wanted.shape)
-        if not torch.equal(bound, wanted):
+        wanted, bound = getattr(action_spec.space, name).cpu(), getattr(planned, name).cpu()
+        if bound.shape[-1:] != wanted.shape[-1:] or not torch.equal(
+            torch.broadcast_to(bound, wanted.shape), wanted
+        ):
             raise ValueError(
-                f"the planner's imagination env plans within [{planned.low.tolist()}, "
-                f"{planned.high.tolist()}], but the action spec's bounds are "
-                f"[{action_spec.space.low.tolist()}, {action_spec.space.high.tolist()}]: build "
-                f"it with DMWMImaginationEnv.from_world_model(world_model, env)."
+                f"{what} within [{planned.low.tolist()}, {planned.high.tolist()}], but the "
+                f"action spec's bounds are [{action_spec.space.low.tolist()}, "
+                f"{action_spec.space.high.tolist()}]: {fix}."
             )
 
 
@@ -137,7 +149,7 @@ class DMWMPolicy(TensorDictSequential):
                 f"action spec has {action_spec.shape[-1]} dims but the world model was built "
                 f"for {world_model.action_dim}."
             )
-        _check_planner_bounds(actor, action_spec)
+        _check_action_bounds(actor, action_spec)
         modules = [
             TensorDictModule(
                 _ActingEncoder(world_model.encoder),

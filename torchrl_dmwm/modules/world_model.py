@@ -93,8 +93,18 @@ class DMWMWorldModel(WorldModelWrapper):
         obs_key: str | None = None,
     ):
         obs_shape = torch.Size(obs_shape)
-        if len(obs_shape) not in (1, 3):
+        if len(obs_shape) not in (1, 3) or min(obs_shape, default=0) < 1:
             raise ValueError(f"obs_shape must be (obs_dim,) or (C, H, W), got {tuple(obs_shape)}.")
+        sizes = dict(action_dim=action_dim, belief_dim=belief_dim, state_dim=state_dim)
+        sizes.update(hidden_dim=hidden_dim, embedding_dim=embedding_dim, cnn_channels=cnn_channels)
+        if bad := [f"{name}={value}" for name, value in sizes.items() if value < 1]:
+            raise ValueError(f"{', '.join(bad)}: the sizes must be >= 1.")
+        if not 1 <= bit_depth <= 8:
+            raise ValueError(
+                f"bit_depth must be in [1, 8] (bits kept of uint8 pixels), got {bit_depth}."
+            )
+        if not min_std >= 0:
+            raise ValueError(f"min_std must be >= 0, got {min_std}.")
         if belief_dim != hidden_dim:
             # TorchRL's RSSMPrior maps the belief with Linear(hidden_dim, ...): the two must match.
             raise ValueError(
@@ -245,6 +255,14 @@ class DMWMWorldModel(WorldModelWrapper):
                 f"{name}: 'action' has shape {tuple(action.shape[tensordict.ndim :])} per step, "
                 f"expected ({self.action_dim},)."
             )
+        dtype = self.reward_net[0].weight.dtype
+        entries = {"action": action} if self.from_pixels else {"action": action, obs_key: obs}
+        for key, value in entries.items():
+            if value.dtype != dtype:
+                raise TypeError(
+                    f"{name}: {key!r} is {value.dtype}, the model's parameters {dtype} (a gym env "
+                    f"with float64 observations needs TorchRL's DoubleToFloat transform)."
+                )
 
     def prior_step(self, *, out_prefix: tuple = (), sample: bool = True) -> RSSMPriorStep:
         """The prior-only transition sharing this model's parameters."""

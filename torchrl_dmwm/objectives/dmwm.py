@@ -28,7 +28,7 @@ from torchrl_dmwm.modules.world_model import DMWMWorldModel
 _LOGGER = logging.getLogger("torchrl_dmwm")
 
 # The caller's entries; every other tensor key is a name DMWMWorldModel reads or writes itself.
-RENAMABLE_KEYS = ("reward", "terminated")
+RENAMABLE_KEYS = ("reward", "terminated", "traj_ids")
 
 
 def _next(key: NestedKey) -> tuple:
@@ -128,8 +128,8 @@ class DMWMLoss(LossModule):
     class _AcceptedKeys:
         """Keys read from the input TensorDict; model outputs are read under ``"next"``.
 
-        Only ``reward`` and ``terminated`` (the caller's entries) can be renamed with
-        :meth:`set_keys`; the others are the names the world model reads and writes.
+        Only ``reward``, ``terminated`` and ``traj_ids`` (the caller's entries) can be renamed
+        with :meth:`set_keys`; the others are the names the world model reads and writes.
 
         Attributes:
             action (NestedKey): the action taken at each step. Defaults to ``"action"``.
@@ -138,6 +138,9 @@ class DMWMLoss(LossModule):
             terminated (NestedKey): termination flag at ``("next", terminated)``, the
                 continuation target. Defaults to ``"terminated"``.
             is_init (NestedKey): episode-start flag. Defaults to ``"is_init"``.
+            traj_ids (NestedKey): trajectory id of each step, as TorchRL's collectors write it;
+                where the batch has it, every slice must keep one id (a ``[T, B]`` reshape of
+                the sampled slices mixes them). Defaults to ``("collector", "traj_ids")``.
             observation (NestedKey): the raw observation at ``("next", observation)``.
                 Defaults to the world model's observation key (``"pixels"`` or
                 ``"observation"``).
@@ -161,6 +164,7 @@ class DMWMLoss(LossModule):
         reward: NestedKey = "reward"
         terminated: NestedKey = "terminated"
         is_init: NestedKey = "is_init"
+        traj_ids: NestedKey = ("collector", "traj_ids")
         observation: NestedKey = "pixels"
         observation_target: NestedKey = "pixels_target"
         reco_observation: NestedKey = "reco_pixels"
@@ -210,6 +214,8 @@ class DMWMLoss(LossModule):
             )
         if imagination_horizon < 1:
             raise ValueError(f"imagination_horizon must be >= 1, got {imagination_horizon}.")
+        if imagination_starts is not None and imagination_starts < 1:
+            raise ValueError(f"imagination_starts must be >= 1 or None, got {imagination_starts}.")
         if feedback_posterior_depth is not None and feedback_posterior_depth < 0:
             raise ValueError(
                 f"feedback_posterior_depth must be >= 0 or None, got {feedback_posterior_depth}."
@@ -259,7 +265,7 @@ class DMWMLoss(LossModule):
         return derived.get(name, self.default_keys.__dataclass_fields__[name].default)
 
     def set_keys(self, **kwargs) -> None:
-        """Rename the caller's ``reward`` / ``terminated`` entries (TorchRL's ``set_keys``).
+        """Rename the caller's ``reward`` / ``terminated`` / ``traj_ids`` entries (``set_keys``).
 
         Every other key is a name the world model reads or writes itself, so it cannot be
         renamed here.
@@ -356,6 +362,13 @@ class DMWMLoss(LossModule):
             raise ValueError(
                 "DMWMLoss: a slice crosses an episode boundary (is_init after its first step); "
                 "sample slices within episodes (SliceSampler with a trajectory key)."
+            )
+        traj_ids = tensordict.get(keys.traj_ids, None)
+        if traj_ids is not None and (traj_ids != traj_ids[:, :1]).any():
+            raise ValueError(
+                f"DMWMLoss: a slice mixes trajectories ({keys.traj_ids!r} changes along its time "
+                f"dim): reshape the sampled batch to [num_slices, slice_len], i.e. "
+                f"buffer.sample().reshape(B, T), not (T, B)."
             )
         reward = tensordict.get(_next(keys.reward))
         if reward.shape != (*tensordict.shape, 1):

@@ -85,6 +85,11 @@ class DMWMOptimizers:
                 self.params["transition"], lr=transition_lr, eps=transition_eps
             ),
         }
+        if not 0 < grad_clip < float("inf"):
+            raise ValueError(
+                f"grad_clip must be a finite max norm > 0, got {grad_clip} (a norm <= 0 would "
+                f"zero or flip every gradient)."
+            )
         self.grad_clip = grad_clip
 
     @staticmethod
@@ -107,13 +112,33 @@ class DMWMOptimizers:
 
         Returns:
             The gradient norm of each group before clipping.
+
+        Raises:
+            TypeError: ``losses`` is not a TensorDict of tensors.
+            ValueError: no loss term carries a gradient (detached losses), or a group's loss
+                does not reach its parameters (the losses of another :class:`DMWMLoss`).
         """
+        if not isinstance(losses, TensorDictBase):
+            raise TypeError(
+                f"DMWMOptimizers.step takes the TensorDict a DMWMLoss returns, got "
+                f"{type(losses).__name__}."
+            )
         grads = {}
         for group, loss in self.group_losses(losses).items():
             if not loss.requires_grad:
                 continue
             grads[group] = torch.autograd.grad(
                 loss, self.params[group], allow_unused=True, retain_graph=True
+            )
+            if all(grad is None for grad in grads[group]):
+                raise ValueError(
+                    f"DMWMOptimizers.step: the {group!r} loss does not depend on this "
+                    f"optimiser's {group} parameters (losses of another DMWMLoss?)."
+                )
+        if not grads:
+            raise ValueError(
+                "DMWMOptimizers.step: no loss term requires grad (detached losses, or computed "
+                "under torch.no_grad()): nothing to step."
             )
         norms = {}
         for group, group_grads in grads.items():

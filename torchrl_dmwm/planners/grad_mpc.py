@@ -109,6 +109,11 @@ class GradMPCPlanner(MPCPlannerBase):
                 "planning_horizon and num_candidates must be >= 1, optim_steps >= 0, "
                 "and step_sizes non-empty."
             )
+        if not all(s > 0 for s in step_sizes) or not init_std >= 0 or not 0 < gamma <= 1:
+            raise ValueError(
+                f"GradMPCPlanner: need step_sizes > 0, init_std >= 0 and 0 < gamma <= 1, got "
+                f"step_sizes={tuple(step_sizes)}, init_std={init_std}, gamma={gamma}."
+            )
         super().__init__(env, action_key=action_key)
         self.in_keys = ["state", "belief"] + (["is_init"] if warm_start else [])
         self.planning_horizon = planning_horizon
