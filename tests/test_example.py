@@ -376,6 +376,9 @@ def test_pixel_smoke_run(tmp_path):
     tiny = [a for a in TINY if not a.startswith("world_model.embedding_dim")]
     run([f"hydra.run.dir={run_dir}", *tiny, *pixels, "video=true"], tmp_path)
     check_run_dir(run_dir, "dmwm_ac")
+    # the uint8 frames' replay passes the resume's check of the memmaps and is reattached
+    resumed = run([f"resume={run_dir}", "max_updates=3"], tmp_path)
+    assert resumed["updates"] == 3 and resumed["replay_transitions"] > 0
     video_dir = run_dir / "logs" / "videos" / "eval"
     if importlib.util.find_spec("torchcodec") is not None:  # the csv logger writes mp4 then
         videos = sorted(video_dir.glob("real_vs_imagined_*.mp4"))
