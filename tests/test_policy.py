@@ -106,3 +106,9 @@ class TestPolicy:
             ValueError, match=r"the actor acts within \[\[-2.0\], \[2.0\]\].*\[\[-1.0\], \[1.0\]\]"
         ):
             make_policy(wm, actor, Bounded(-1.0, 1.0, (1,)))
+        policy = make_policy(wm, actor, env.action_spec)
+        env.append_transform(policy.make_tensordict_primer())
+        td = env.reset()
+        td["observation"] = torch.zeros(5)  # Pendulum's are 3-dim
+        with pytest.raises(ValueError, match=r"observation has shape \(5,\).*built for \(3,\)"):
+            policy(td)

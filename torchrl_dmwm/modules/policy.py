@@ -31,11 +31,17 @@ from torchrl_dmwm.modules.world_model import DMWMWorldModel
 class _ActingEncoder(nn.Module):
     """The world model's encoder without dequantisation noise, for one observation at a time."""
 
-    def __init__(self, encoder: nn.Module):
+    def __init__(self, encoder: nn.Module, obs_shape: torch.Size):
         super().__init__()
         self.encoder = encoder
+        self.obs_shape = tuple(obs_shape)
 
     def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        if tuple(observation.shape[-len(self.obs_shape) :]) != self.obs_shape:
+            raise ValueError(
+                f"DMWMPolicy: the observation has shape {tuple(observation.shape)}, the world "
+                f"model was built for {self.obs_shape} per step (another env?)."
+            )
         training = self.encoder.training
         self.encoder.train(False)
         try:
@@ -152,7 +158,7 @@ class DMWMPolicy(TensorDictSequential):
         _check_action_bounds(actor, action_spec)
         modules = [
             TensorDictModule(
-                _ActingEncoder(world_model.encoder),
+                _ActingEncoder(world_model.encoder, world_model.obs_shape),
                 in_keys=[world_model.obs_key],
                 out_keys=["encoded_latents"],
             ),
