@@ -80,3 +80,15 @@ def agent_checkpoint() -> dict:
 def test_bad_action_bounds_are_refused(low, high, message):
     with pytest.raises(ValueError, match=message):
         DMWMAgent((5,), low, high, **SIZES)
+
+
+def test_from_env_names_a_missing_observation_key():
+    from torchrl_dmwm.envs import make_env
+
+    env = make_env("cartpole-swingup", max_episode_steps=5)
+    with pytest.raises(KeyError, match="the env has no observation 'pixels'; it has"):
+        DMWMAgent.from_env(
+            env,
+            world_model={"obs_key": "pixels"},
+            **{k: v for k, v in SIZES.items() if k != "world_model"},
+        )

@@ -20,7 +20,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_dmwm.modules.actor_critic import make_actor, make_value
 from torchrl_dmwm.modules.logic import LINN
-from torchrl_dmwm.modules.world_model import DMWMWorldModel
+from torchrl_dmwm.modules.world_model import DMWMWorldModel, env_observation
 
 CHECKPOINT_VERSION = 1
 
@@ -118,11 +118,7 @@ class DMWMAgent(nn.Module):
     @classmethod
     def from_env(cls, env: EnvBase, **kwargs) -> DMWMAgent:
         """Build an agent whose observation and action sizes are read from ``env``'s specs."""
-        observation_spec = env.observation_spec
-        obs_key = (kwargs.get("world_model") or {}).get("obs_key")
-        if obs_key is None:
-            obs_key = "pixels" if "pixels" in observation_spec.keys() else "observation"
-        obs_shape = observation_spec[obs_key].shape[len(env.batch_size) :]
+        _, obs_shape = env_observation(env, (kwargs.get("world_model") or {}).get("obs_key"))
         spec = env.action_spec
         if not isinstance(spec, Bounded):
             raise TypeError(f"DMWM needs a bounded continuous action spec, got {type(spec)}.")

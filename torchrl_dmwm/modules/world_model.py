@@ -34,6 +34,24 @@ class _Concat(nn.Module):
         return torch.cat(tensors, -1)
 
 
+def env_observation(env: EnvBase, obs_key=None) -> tuple:
+    """``(obs_key, per-step shape)`` of the observation a world model of ``env`` reads.
+
+    ``obs_key=None`` takes ``"pixels"`` if the env has it, else ``"observation"``.
+
+    Raises:
+        KeyError: the env has no such observation.
+    """
+    observation_spec = env.observation_spec
+    if obs_key is None:
+        obs_key = "pixels" if "pixels" in observation_spec.keys() else "observation"
+    if obs_key not in observation_spec.keys():
+        raise KeyError(
+            f"the env has no observation {obs_key!r}; it has {list(observation_spec.keys())}."
+        )
+    return obs_key, observation_spec[obs_key].shape[len(env.batch_size) :]
+
+
 class DMWMWorldModel(WorldModelWrapper):
     """RSSM-S1 world model with TorchRL's Dreamer keys.
 
@@ -209,15 +227,7 @@ class DMWMWorldModel(WorldModelWrapper):
         Uses ``"pixels"`` if the env has it, else ``"observation"``; other keyword arguments are
         passed to the constructor.
         """
-        observation_spec = env.observation_spec
-        obs_key = kwargs.pop("obs_key", None)
-        if obs_key is None:
-            obs_key = "pixels" if "pixels" in observation_spec.keys() else "observation"
-        if obs_key not in observation_spec.keys():
-            raise KeyError(
-                f"the env has no observation {obs_key!r}; it has {list(observation_spec.keys())}."
-            )
-        obs_shape = observation_spec[obs_key].shape[len(env.batch_size) :]
+        obs_key, obs_shape = env_observation(env, kwargs.pop("obs_key", None))
         action_dim = env.action_spec.shape[-1]
         return cls(obs_shape, action_dim, obs_key=obs_key, **kwargs)
 
