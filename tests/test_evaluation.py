@@ -233,6 +233,19 @@ class TestMetrics:
         # [..., T] episodes: a [1, 3, T] batch filters as the [3, T] one
         grid = filter_posterior(agent.world_model, episodes.unsqueeze(0))["next", "features"]
         torch.testing.assert_close(grid[0], a)
+        # episodes that do not fit the world model are named, not a torch error deep inside
+        with pytest.raises(
+            KeyError, match="the episodes have no entry \\('next', 'observation'\\)"
+        ):
+            consistency_by_horizon(agent, episodes.exclude(("next", "observation")), (3,))
+        bad = episodes.clone()
+        bad["action"] = torch.zeros(3, STEPS, 2)
+        with pytest.raises(
+            ValueError, match=r"'action' has shape \(2,\) per step, expected \(1,\)"
+        ):
+            filter_posterior(agent.world_model, bad)
+        with pytest.raises(ValueError, match="open_loop_error: no episodes"):
+            open_loop_error(agent.world_model, episodes[:0], context=2, horizon=3)
 
     def test_regularisers_and_global_chain(self, trained):
         agent, episodes = trained
@@ -530,10 +543,16 @@ class TestRuns:
             tmp_path / "multirun" / "2025-01-01" / "12-00-00", "dreamer", 1, checkpoint=False
         )
         (tmp_path / "multirun" / "2025-01-01" / "12-00-00" / "multirun.yaml").write_text("{}")
-        found = find_runs(
-            [tmp_path / "multirun" / "2025-01-01", a, tmp_path / "multirun" / "x.yaml"]
-        )
+        with pytest.warns(UserWarning, match="x.yaml does not exist; skipped"):
+            found = find_runs(
+                [tmp_path / "multirun" / "2025-01-01", a, tmp_path / "multirun" / "x.yaml"]
+            )
         assert found == [a, b]
+        assert find_runs(str(a)) == [a]  # one path alone, not its characters
+        # a run killed before its summary: found by its checkpoint
+        killed = make_run(tmp_path / "sweep", "dmwm_ac", 2)
+        (killed / "summary.json").unlink()
+        assert find_runs([tmp_path / "sweep"]) == [killed]
 
     def test_report_cli_two_runs(self, tmp_path):
         runs = [make_run(tmp_path, "dmwm_ac", 0, bonus=5.0), make_run(tmp_path, "dreamer", 0)]

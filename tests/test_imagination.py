@@ -119,6 +119,7 @@ def test_set_specs_from_env_takes_action_spec():
 def test_env_device_is_the_world_models_and_a_different_one_is_refused():
     wm = make_world_model()
     assert DMWMImaginationEnv(wm).device == torch.device("cpu")
+    assert DMWMImaginationEnv(wm, device="cpu:0").device == torch.device("cpu")  # the same CPU
     with pytest.raises(ValueError, match="is not the world model's"):
         DMWMImaginationEnv(wm, device="meta")
     # nothing of the shared world model was moved

@@ -150,7 +150,8 @@ class DMWMImaginationEnv(DreamerEnv):
             )
         model_device = next(world_model.parameters()).device
         requested = torch.device(device) if device is not None else model_device
-        if requested.type != model_device.type or requested.index not in (None, model_device.index):
+        same_index = requested.type == "cpu" or requested.index in (None, model_device.index)
+        if requested.type != model_device.type or not same_index:
             # TorchRL's ModelBasedEnvBase would move the shared prior and heads in place
             raise ValueError(
                 f"DMWMImaginationEnv: device {device} is not the world model's "

@@ -88,6 +88,8 @@ def _check_episodes(episodes: TensorDictBase, name: str) -> None:
             f"{name} expects [E, T] episodes (see collect_episodes), got batch size "
             f"{tuple(episodes.batch_size)}."
         )
+    if episodes.shape[0] < 1:
+        raise ValueError(f"{name}: no episodes (batch size {tuple(episodes.batch_size)}).")
     if (_lengths(episodes) < 1).any():
         raise ValueError(f"{name}: an episode has no valid step.")
 
@@ -135,11 +137,15 @@ def filter_posterior(
         ``sample=True``, every other output of the world model's forward).
     """
     obs_key = ("next", world_model.obs_key)
+    for key in ("action", obs_key):
+        if episodes.get(key, None) is None:
+            raise KeyError(f"filter_posterior: the episodes have no entry {key!r}.")
     td = TensorDict(
         {"action": episodes.get("action"), obs_key: episodes.get(obs_key)},
         batch_size=episodes.batch_size,
         device=episodes.device,
     )
+    world_model.check_input(td)  # shapes and dtypes, named
     is_init = episodes.get("is_init", None)
     if is_init is not None:
         td.set("is_init", is_init)

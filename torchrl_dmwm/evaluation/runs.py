@@ -22,6 +22,7 @@ import inspect
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -81,24 +82,28 @@ def is_run_dir(path: str | Path) -> bool:
     )
 
 
-def find_runs(paths: Iterable[str | Path]) -> list[Path]:
+def find_runs(paths: str | Path | Iterable[str | Path]) -> list[Path]:
     """Run directories among ``paths``, searching directories that are not runs recursively.
 
-    So ``multirun/*/*`` works whether Hydra's sweep layout puts the runs one or two levels down.
-    Files (e.g. Hydra's ``multirun.yaml``) are skipped; duplicates are removed, order is kept.
+    So ``multirun/*/*`` works whether Hydra's sweep layout puts the runs one or two levels down;
+    a run killed before it finished (``checkpoints/last.pt``, no ``summary.json``) is found too.
+    Files (e.g. Hydra's ``multirun.yaml``) are skipped, a path that does not exist is warned
+    about; duplicates are removed, order is kept. One path may be given alone.
     """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
     found: list[Path] = []
     for path in map(Path, paths):
         if is_run_dir(path):
             found.append(path)
         elif path.is_dir():
-            found.extend(
-                sorted(
-                    p.parent
-                    for p in path.rglob("summary.json")
-                    if ".hydra" not in p.parts and is_run_dir(p.parent)
-                )
-            )
+            checkpoints = (p for p in path.rglob("last.pt") if p.parent.name == "checkpoints")
+            runs = {p.parent for p in path.rglob("summary.json")} | {
+                p.parent.parent for p in checkpoints
+            }
+            found.extend(sorted(p for p in runs if ".hydra" not in p.parts and is_run_dir(p)))
+        elif not path.exists():
+            warnings.warn(f"find_runs: {path} does not exist; skipped.", stacklevel=2)
     unique, seen = [], set()
     for path in found:
         key = path.resolve()

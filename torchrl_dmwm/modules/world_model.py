@@ -242,10 +242,17 @@ class DMWMWorldModel(WorldModelWrapper):
 
     def forward(self, tensordict: TensorDictBase, **kwargs) -> TensorDictBase:
         """Check the batch, then encode, filter, decode and predict rewards in place."""
-        self._check_input(tensordict)
+        self.check_input(tensordict)
         return super().forward(tensordict, **kwargs)
 
-    def _check_input(self, tensordict: TensorDictBase) -> None:
+    def check_input(self, tensordict: TensorDictBase) -> None:
+        """Check a ``[..., T]`` input: ``action`` and ``("next", obs_key)``, shapes, dtypes.
+
+        Raises:
+            KeyError: an entry is missing.
+            ValueError: a per-step shape differs from the model's, or there is no time dim.
+            TypeError: an entry's dtype is not the model's parameters'.
+        """
         name = type(self).__name__
         obs_key = ("next", self.obs_key)
         for key in ("action", obs_key):
