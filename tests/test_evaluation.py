@@ -126,6 +126,10 @@ class TestMetrics:
         agent.train()
         again = consistency_by_horizon(agent, episodes, (2, 5, 40), starts_per_episode=4)
         assert again == out and agent.linn.training and agent.world_model.training
+        assert consistency_by_horizon(agent, episodes, 5, starts_per_episode=4) == {5: out[5]}
+        for bad in ("25", (2.7,), (0, 5), (True,)):
+            with pytest.raises(ValueError, match="horizons must be positive ints"):
+                consistency_by_horizon(agent, episodes, bad)
 
     def test_open_loop_error_shapes(self, trained):
         agent, episodes = trained

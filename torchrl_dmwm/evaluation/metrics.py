@@ -25,6 +25,7 @@ is the posterior at ``o_{t+1}``, and ``action[t + 1]`` is the action taken from 
 from __future__ import annotations
 
 import contextlib
+import numbers
 from collections.abc import Iterable
 
 import torch
@@ -80,6 +81,24 @@ def _mask(episodes: TensorDictBase) -> Tensor:
 
 def _lengths(episodes: TensorDictBase) -> Tensor:
     return _mask(episodes).sum(-1)
+
+
+def sorted_horizons(horizons: int | Iterable[int]) -> list[int]:
+    """The distinct horizons, sorted; one int or an iterable of positive ints (not a string).
+
+    Raises:
+        ValueError: none given, or one that is not a positive int.
+    """
+    if isinstance(horizons, str):
+        raise ValueError(f"horizons must be positive ints, got {horizons!r}.")
+    given = [horizons] if isinstance(horizons, numbers.Integral) else list(horizons)
+    if not all(
+        isinstance(h, numbers.Integral) and not isinstance(h, bool) and h >= 1 for h in given
+    ):
+        raise ValueError(f"horizons must be positive ints, got {horizons!r}.")
+    if not given:
+        raise ValueError("horizons must be positive ints, got none.")
+    return sorted({int(h) for h in given})
 
 
 def _check_episodes(episodes: TensorDictBase, name: str) -> None:
@@ -277,9 +296,7 @@ def consistency_per_episode(
     Returns:
         ``{H: float32 tensor [E]}``.
     """
-    horizons = sorted({int(h) for h in horizons})
-    if not horizons or horizons[0] < 1:
-        raise ValueError(f"horizons must be positive ints, got {horizons}.")
+    horizons = sorted_horizons(horizons)
     _check_episodes(episodes, "consistency_by_horizon")
     world_model, linn = agent.world_model, agent.linn
     n_episodes = episodes.shape[0]

@@ -41,6 +41,7 @@ from torchrl_dmwm.evaluation.metrics import (
     open_loop_error,
     posterior_transitions,
     regulariser_satisfaction,
+    sorted_horizons,
 )
 
 if TYPE_CHECKING:
@@ -340,7 +341,7 @@ def evaluate_run(
         seed = int(fields["seed"] or 0) + HELD_OUT_SEED_OFFSET
     params = {
         "n_episodes": int(n_episodes),
-        "horizons": sorted({int(h) for h in horizons}),
+        "horizons": sorted_horizons(horizons),
         "starts_per_episode": int(starts_per_episode),
         "context": int(context),
         "open_loop_horizon": int(open_loop_horizon),
