@@ -181,6 +181,28 @@ def test_value_bootstrap_accepts_the_value_operator_or_its_mlp():
     wrong = TensorDictModule(value.module, in_keys=["belief", "state"], out_keys=["v"])
     with pytest.raises(ValueError, match="must read \\['state', 'belief'\\]"):
         make_planner(value=wrong)
+    # a value of another world model's sizes, or with several outputs, is named at once
+    other = make_value(state_dim=8, belief_dim=16, num_cells=8)
+    with pytest.raises(ValueError, match=r"does not take this world model's state \(4\) and"):
+        make_planner(value=other)
+    three = torch.nn.Bilinear(4, 16, 3)
+    with pytest.raises(ValueError, match=r"must give \[N, 1\] values, got \(1, 3\)"):
+        make_planner(value=three)
+
+
+@pytest.mark.parametrize(
+    ("entries", "message"),
+    [
+        ({"horizon": "3"}, "planning_horizon='3'"),
+        ({"iterations": 1.5}, "optim_steps=1.5"),
+        ({"keep_best": "false"}, "keep_best='false'"),
+        ({"value_bootstrap": "false"}, "value_bootstrap='false': a bool"),
+    ],
+)
+def test_from_config_refuses_entries_of_the_wrong_type(entries, message):
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    with pytest.raises(TypeError, match=message):
+        GradMPCPlanner.from_config(entries, wm)
 
 
 def test_an_imagination_env_with_a_batch_size_plans_within_its_bounds():

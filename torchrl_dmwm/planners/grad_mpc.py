@@ -18,6 +18,7 @@ README).
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Mapping, Sequence
 
 import torch
@@ -41,6 +42,27 @@ CONFIG_ARGS = {
     "optimizer": "optimizer",
     "keep_best": "keep_best",
 }
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _check_value(value: nn.Module, env: DMWMImaginationEnv) -> None:
+    """The value must map one ``(state, belief)`` of ``env``'s world model to one number."""
+    state = torch.zeros(1, env.state_dim, device=env.device)
+    belief = torch.zeros(1, env.belief_dim, device=env.device)
+    try:
+        with torch.no_grad():
+            out = value(state, belief)
+    except RuntimeError as error:
+        raise ValueError(
+            f"GradMPCPlanner: the value does not take this world model's state "
+            f"({env.state_dim}) and belief ({env.belief_dim}): {error}"
+        ) from error
+    if not isinstance(out, torch.Tensor) or out.shape != (1, 1):
+        shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+        raise ValueError(f"GradMPCPlanner: the value must give [N, 1] values, got {shape}.")
 
 
 class GradMPCPlanner(MPCPlannerBase):
@@ -104,6 +126,15 @@ class GradMPCPlanner(MPCPlannerBase):
             raise ValueError(
                 f"GradMPCPlanner: optimizer must be one of {OPTIMIZERS}, got {optimizer!r}."
             )
+        counts = dict(planning_horizon=planning_horizon, num_candidates=num_candidates)
+        counts["optim_steps"] = optim_steps
+        flags = dict(warm_start=warm_start, keep_best=keep_best)
+        if bad := [f"{k}={v!r}" for k, v in counts.items() if not _is_int(v)] + [
+            f"{k}={v!r}" for k, v in flags.items() if not isinstance(v, bool)
+        ]:
+            raise TypeError(
+                f"GradMPCPlanner: {', '.join(bad)}: the counts must be ints and the flags bools."
+            )
         if planning_horizon < 1 or num_candidates < 1 or optim_steps < 0 or not step_sizes:
             raise ValueError(
                 "planning_horizon and num_candidates must be >= 1, optim_steps >= 0, "
@@ -129,6 +160,8 @@ class GradMPCPlanner(MPCPlannerBase):
                     f"{value.in_keys}."
                 )
             value = value.module
+        if value is not None:
+            _check_value(value, env)
         self.value = value
         self.warm_start = warm_start
         self.optimizer = optimizer
@@ -165,7 +198,10 @@ class GradMPCPlanner(MPCPlannerBase):
         options = {arg: planner[key] for key, arg in CONFIG_ARGS.items() if key in planner}
         if gamma is not None:
             options["gamma"] = gamma
-        if not planner.get("value_bootstrap", True):
+        bootstrap = planner.get("value_bootstrap", True)
+        if not isinstance(bootstrap, bool):
+            raise TypeError(f"GradMPCPlanner.from_config: value_bootstrap={bootstrap!r}: a bool.")
+        if not bootstrap:
             value = None
         imagination = DMWMImaginationEnv.from_world_model(world_model, env)
         return cls(imagination, value=value, **options)
