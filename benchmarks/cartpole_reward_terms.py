@@ -76,7 +76,8 @@ def _checkpoint(run_dir: str, which: str = "last") -> dict:
     checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     env_info = checkpoint["env"]
     if not env_info["name"].startswith("cartpole-") or env_info.get("from_pixels"):
-        raise ValueError(f"{run_dir}: needs a state cartpole run, got {env_info['name']}.")
+        got = f"{'a pixel run of ' if env_info.get('from_pixels') else ''}{env_info['name']}"
+        raise ValueError(f"{run_dir}: needs a state cartpole run, got {got}.")
     return checkpoint
 
 
@@ -200,6 +201,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.posterior_mean and args.exploration_noise is None:
         parser.error("--posterior-mean needs --exploration-noise")
+    if args.episodes < 1 or (args.collected or 0) < 0 or (args.exploration_noise or 0) < 0:
+        parser.error("--episodes must be >= 1, --collected and --exploration-noise >= 0")
     if args.collected is not None and args.checkpoint != "last":
         parser.error("--collected reads the run's replay, not a checkpoint's agent")
     columns = ("return", *FACTORS, "|u| > 0.9", "upright > 0.95", "falls / ep.")

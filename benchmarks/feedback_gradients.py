@@ -140,6 +140,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--retrain-steps", type=int, default=500, help="its LINN updates")
     parser.add_argument("--retrain-slices", type=int, default=512, help="its training slices")
     args = parser.parse_args(argv)
+    if args.slices < 1 or args.threads < 1 or args.retrain_steps < 0 or args.retrain_slices < 1:
+        parser.error("--slices, --threads, --retrain-slices must be >= 1, --retrain-steps >= 0")
     torch.set_num_threads(args.threads)
     for run in args.runs:
         config = OmegaConf.load(run / "config.yaml")

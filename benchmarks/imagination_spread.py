@@ -98,6 +98,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--samples", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0, help="added to the held-out env seed")
     args = parser.parse_args(argv)
+    if args.context < 1 or args.horizon < 1 or args.samples < 2:
+        parser.error("--context and --horizon must be >= 1, --samples >= 2 (for their spread)")
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
     checkpoint = torch.load(

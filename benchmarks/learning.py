@@ -144,7 +144,10 @@ def main() -> None:
             for future in futures:
                 print(f"done: {future.result()}", flush=True)
         print(f"grid of {len(grid)} runs: {(time.time() - start) / 60:.0f} min wall")
-    print(table(args.root, args.tasks, args.algos, args.seeds, args.at))
+    text = table(args.root, args.tasks, args.algos, args.seeds, args.at)
+    if len(text.splitlines()) == 2:  # the header only
+        sys.exit(f"no finished run of this grid (tasks, algos, seeds) under {args.root}")
+    print(text)
 
 
 if __name__ == "__main__":

@@ -97,6 +97,14 @@ def test_posterior_mean_needs_exploration_noise(tiny_run_dir, capsys):
     assert "--posterior-mean needs --exploration-noise" in error
 
 
+@pytest.mark.parametrize(
+    "flags", [["--episodes", "0"], ["--collected", "-1"], ["--exploration-noise", "-0.3"]]
+)
+def test_counts_and_noise_out_of_range_are_refused(tiny_run_dir, capsys, flags):
+    error = refused([str(tiny_run_dir), *flags], capsys)
+    assert "--episodes must be >= 1, --collected and --exploration-noise >= 0" in error
+
+
 def test_collected_and_exploration_noise_are_exclusive(tiny_run_dir, capsys):
     error = refused([str(tiny_run_dir), "--collected", "1", "--exploration-noise", "0.3"], capsys)
     assert "not allowed with argument --collected" in error

@@ -84,3 +84,12 @@ def test_a_retrained_linn_has_the_settings_and_learns(agent):
     assert (trained.kappa, trained.negatives, trained.negatives_from) == (5.0, 4, "trajectory")
     assert (trained.logic_dim, trained.depth) == (agent.linn.logic_dim, agent.linn.depth)
     assert logic_loss(trained) < logic_loss(fresh)
+
+
+def test_empty_batches_are_refused(capsys):
+    from benchmarks.feedback_gradients import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["no_run", "--slices", "0"])
+    assert exit_info.value.code == 2
+    assert "--slices, --threads, --retrain-slices must be >= 1" in capsys.readouterr().err

@@ -67,3 +67,11 @@ def test_policy_and_a_constant_action_are_exclusive(tiny_run_dir, capsys):
         main([str(tiny_run_dir), "--policy", "--action", "0.5"])
     assert exit_info.value.code == 2
     assert "not allowed with argument --policy" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags", [["--horizon", "0"], ["--context", "0"], ["--samples", "1"]])
+def test_empty_rollouts_and_a_single_sample_are_refused(tiny_run_dir, capsys, flags):
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(tiny_run_dir), *flags])
+    assert exit_info.value.code == 2
+    assert "--context and --horizon must be >= 1, --samples >= 2" in capsys.readouterr().err

@@ -65,3 +65,10 @@ def test_one_seed_gets_no_spread():
     assert learning._mean_std([723.46]) == "723.5"
     assert learning._mean_std([846.0, 724.0]) == "785.0 ± 61.0"
     assert learning._mean_std([]) == "-"
+
+
+def test_table_only_without_a_finished_run_says_so(tmp_path, monkeypatch):
+    argv = ["learning.py", "--root", str(tmp_path / "missing"), "--table-only"]
+    monkeypatch.setattr(learning.sys, "argv", argv)
+    with pytest.raises(SystemExit, match="no finished run of this grid .* under .*missing"):
+        learning.main()
