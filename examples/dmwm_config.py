@@ -106,6 +106,10 @@ class ActorCriticConfig:
     # Not in the paper (DreamerV3: 0.3): the value also regresses on the replayed posterior
     # states towards TD(λ) returns of the real rewards, at this weight per step. 0 is the paper's.
     replay_value_weight: float = 0.0
+    # Not in the paper (DreamerV2's target critic, as an EMA): > 0 bootstraps the λ-returns of
+    # the actor, the value and the replay value from an EMA of the value's weights with this
+    # decay per update (objectives/slow_value.py). 0, the paper's, bootstraps from the value.
+    slow_value_decay: float = 0.0
     # Dreamer samples the prior state at every imagined step; false rolls the prior mean instead
     # (deterministic imagination, not in the paper). On state cartpole-balance it did worse than
     # sampling (one seed, docs/results/README.md).

@@ -42,6 +42,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from torch.optim.swa_utils import AveragedModel  # noqa: E402
 from torchrl.collectors import Collector, MultiAsyncCollector  # noqa: E402
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer  # noqa: E402
 from torchrl.envs import StepCounter, TransformedEnv  # noqa: E402
@@ -70,7 +71,11 @@ from torchrl_dmwm.envs import (  # noqa: E402
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
 from torchrl_dmwm.evaluation.runs import BEST_CHECKPOINT_FILE, CHECKPOINT_FILE  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
-from torchrl_dmwm.objectives import imagined_actor_entropy, replay_value_loss  # noqa: E402
+from torchrl_dmwm.objectives import (  # noqa: E402
+    imagined_actor_entropy,
+    make_slow_value,
+    replay_value_loss,
+)
 from torchrl_dmwm.run_logs import purge_tensorboard_after, set_aside_rows_after  # noqa: E402
 
 register_configs()
@@ -279,7 +284,9 @@ def build_actor_critic(
 
     ``env`` is a real env of the run (its specs shape the imagination env). With ``algo=dreamer``
     System 2 only scores the imagined steps (``train/consistency_imagined``), it never shapes
-    their rewards.
+    their rewards. With ``actor_critic.slow_value_decay > 0`` the actor loss's value model (which
+    its λ-returns, and so the value's targets, bootstrap from) is the value's slow EMA copy,
+    ``actor_loss.value_model``, that :func:`actor_critic_step` updates.
     """
     ac = cfg.actor_critic
     imagination_env = TransformedEnv(
@@ -289,8 +296,11 @@ def build_actor_critic(
             reward_shaping=ac.logic_reward_shaping if cfg.algo != "dreamer" else 0.0,
         ),
     )
+    bootstrap = agent.value
+    if ac.slow_value_decay > 0:
+        bootstrap = make_slow_value(agent.value, ac.slow_value_decay)
     actor_loss = DreamerActorLoss(
-        agent.actor, agent.value, imagination_env, imagination_horizon=cfg.imagination_horizon
+        agent.actor, bootstrap, imagination_env, imagination_horizon=cfg.imagination_horizon
     )
     # time_dim: TorchRL 0.15's actor loss hands the estimator a batch-less tensordict of [B, H, 1]
     # rewards and values, whose time dim it then takes to be the last (size 1): every λ-return
@@ -299,6 +309,12 @@ def build_actor_critic(
         ValueEstimators.TDLambda, gamma=ac.gamma, lmbda=ac.lmbda, time_dim=-2
     )
     return actor_loss, DreamerValueLoss(agent.value, gamma=ac.gamma)
+
+
+def slow_value_of(losses: tuple[DreamerActorLoss, DreamerValueLoss]) -> AveragedModel | None:
+    """The slow value the actor loss bootstraps from, ``None`` where it is the value itself."""
+    value_model = losses[0].value_model
+    return value_model if isinstance(value_model, AveragedModel) else None
 
 
 def build_actor_critic_optimizers(cfg: DictConfig, agent: DMWMAgent) -> dict:
@@ -343,11 +359,15 @@ def actor_critic_step(
         loss_value = value_td["loss_value"]
         if ac.replay_value_weight > 0:
             # TorchRL's imagined value loss sums its H steps: weigh the replay states alike
-            replay = replay_value_loss(agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda)
+            replay = replay_value_loss(
+                agent.value, batch, gamma=ac.gamma, lmbda=ac.lmbda, bootstrap=slow_value_of(losses)
+            )
             loss_value = loss_value + ac.replay_value_weight * cfg.imagination_horizon * replay
     grad_norms["value"] = optimizer_step(
         loss_value, optimizers["value"], agent.value, cfg.grad_clip, "value"
     )
+    if (slow := slow_value_of(losses)) is not None:
+        slow.update_parameters(agent.value)
     metrics = {"train/loss_actor": actor_td["loss_actor"].item()}
     metrics["train/consistency_imagined"] = imagined["next", "logic", "consistency"].mean().item()
     if ac.entropy_weight > 0:
@@ -495,13 +515,15 @@ def save_checkpoint(
     replay_buffer,
     logger,
     device,
+    slow_value=None,
 ):
     """Refresh the replay buffer's state on disk, then write ``checkpoints/last.pt`` atomically.
 
     The replay data (memmaps) is written in place as it is collected; its small metadata files
     (length, cursor, ...) are also kept in ``last.pt`` and restored from it on resume, so a kill
     while TorchRL rewrites them leaves the last checkpoint whole. ``best`` (the content of
-    ``best.pt``, or ``None``) goes in too, so a resume restores the best policy of its history.
+    ``best.pt``, or ``None``) goes in too, so a resume restores the best policy of its history;
+    ``slow_value`` (the actor-critic's slow value, or ``None``) likewise.
     """
     replay_dir = run_dir / "replay"
     replay_buffer.dumps(replay_dir)
@@ -509,6 +531,7 @@ def save_checkpoint(
         "agent": agent.checkpoint(),
         "env": checkpoint_env_info(cfg),
         "optimizers": {name: opt.state_dict() for name, opt in optimizers.items()},
+        "slow_value": None if slow_value is None else slow_value.state_dict(),
         "counters": dict(counters),
         "eval_history": list(eval_history),
         "best": best,
@@ -687,6 +710,11 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             f"actor_critic.gamma={gamma}, actor_critic.lmbda={lmbda}: need 0 < gamma <= 1 and "
             f"0 <= lmbda <= 1."
         )
+    if not 0 <= cfg.actor_critic.slow_value_decay < 1:
+        raise ValueError(
+            f"actor_critic.slow_value_decay={cfg.actor_critic.slow_value_decay}: must be in "
+            f"[0, 1) (0: the λ-returns bootstrap from the value itself)."
+        )
     if cfg.seed_episodes < 0 or cfg.pretrain_updates < 0:
         raise ValueError(
             f"seed_episodes={cfg.seed_episodes}, pretrain_updates={cfg.pretrain_updates}: "
@@ -779,6 +807,11 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         agent.load_state_dict(DMWMAgent.from_checkpoint(state["agent"]).state_dict())
         for name, opt in optimizers.items():
             opt.load_state_dict(state["optimizers"][name])
+        if (slow := slow_value_of(actor_critic)) is not None:
+            if state.get("slow_value") is not None:
+                slow.load_state_dict(state["slow_value"])
+            else:  # a run that trained without it: the slow value starts from the value
+                slow.module.load_state_dict(agent.value.state_dict())
         counters.update(state["counters"])
         eval_history = list(state["eval_history"])
         best = state.get("best")  # checkpoints of earlier versions hold none
@@ -872,6 +905,7 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             replay_buffer=replay_buffer,
             logger=logger,
             device=device,
+            slow_value=slow_value_of(actor_critic),
         )
 
     progress = None

@@ -481,6 +481,7 @@ def test_world_model_weights_and_the_feedback_reach_the_loss(script):
         (["collector=async"], "collector must be one of sync, multi_async, got 'async'"),
         (["actor_critic.gamma=1.5"], "actor_critic.gamma=1.5, actor_critic.lmbda=0.95: need"),
         (["device=gpu0"], "device='gpu0' cannot be used here"),
+        (["actor_critic.slow_value_decay=1"], "actor_critic.slow_value_decay=1.0: must be in"),
         pytest.param(
             ["device=cuda"],
             "device='cuda' cannot be used here",
@@ -535,3 +536,86 @@ def test_the_actor_loss_bootstraps_td_lambda_returns_along_the_horizon(script, l
         bootstrap = (1 - lmbda) * next_value[:, t] + lmbda * expected[:, t + 1]
         expected[:, t] = reward[:, t] + gamma * bootstrap
     torch.testing.assert_close(actor_loss.lambda_target(reward, next_value), expected)
+
+
+def pendulum_agent_and_losses(script, overrides):
+    """A default-config agent on gym Pendulum and the script's actor-critic losses."""
+    pytest.importorskip("gymnasium")
+    from dmwm_config import register_configs
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_dmwm import make_env
+
+    register_configs()
+    env = make_env("gym:Pendulum-v1")
+    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
+        cfg = compose("config", overrides=overrides)
+    agent = script.build_agent(cfg, env)
+    return cfg, agent, script.build_actor_critic(cfg, agent, env)
+
+
+def posterior_batch(cfg, batch=2, length=5):
+    """A replay batch as ``DMWMLoss`` leaves it: posterior states, rewards and done flags."""
+    state_dim, belief_dim = cfg.world_model.state_dim, cfg.world_model.belief_dim
+    return TensorDict(
+        {
+            "next": {
+                "state": torch.randn(batch, length, state_dim),
+                "belief": torch.randn(batch, length, belief_dim),
+                "reward": torch.rand(batch, length, 1),
+                "done": torch.zeros(batch, length, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch, length, 1, dtype=torch.bool),
+            }
+        },
+        [batch, length],
+    )
+
+
+@pytest.mark.parametrize("decay", [0.0, 0.9])
+def test_the_lambda_returns_bootstrap_from_the_slow_value_that_trails_the_value(script, decay):
+    torch.manual_seed(0)
+    cfg, agent, losses = pendulum_agent_and_losses(
+        script, [f"actor_critic.slow_value_decay={decay}"]
+    )
+    slow = script.slow_value_of(losses)
+    assert (slow is None) == (decay == 0)
+    assert losses[0].value_model is (agent.value if slow is None else slow)
+    optimizers = script.build_actor_critic_optimizers(cfg, agent)
+    batch = posterior_batch(cfg)
+    values = []
+    for _ in range(2):
+        script.actor_critic_step(cfg, agent, losses, optimizers, batch, torch.device("cpu"))
+        values.append([p.detach().clone() for p in agent.value.parameters()])
+    if slow is not None:  # copied at the first step, averaged at the second
+        assert int(slow.n_averaged) == 2
+        for averaged, v1, v2 in zip(slow.module.parameters(), *values, strict=True):
+            torch.testing.assert_close(averaged, decay * v1 + (1 - decay) * v2)
+    starts = batch.get("next").select("state", "belief").reshape(-1)
+
+    def lambda_target():
+        torch.manual_seed(1)
+        return losses[0](starts)[1]["lambda_target"]
+
+    before = lambda_target()
+    with torch.no_grad():
+        agent.value.module[-1].bias.add_(100.0)  # only the value being trained moves
+    moved = (lambda_target() - before).abs().min()
+    assert moved == 0 if slow is not None else moved > 1.0
+
+
+def test_the_slow_value_is_checkpointed_and_resumed(tmp_path):
+    run_dir = tmp_path / "run"
+    slow = ["actor_critic.slow_value_decay=0.9"]
+    run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *slow], tmp_path)
+    ckpt_path = run_dir / "checkpoints" / "last.pt"
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    assert int(ckpt["slow_value"]["n_averaged"]) == 2
+    weights = ckpt["agent"]["state_dict"]
+    slow_weights = {k: v for k, v in ckpt["slow_value"].items() if k.startswith("module.")}
+    assert slow_weights and all(
+        not torch.equal(v, weights[f"value.{k.removeprefix('module.')}"])
+        for k, v in slow_weights.items()
+    )
+    run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
+    resumed = torch.load(ckpt_path, weights_only=False)["slow_value"]
+    assert int(resumed["n_averaged"]) == 3  # it went on from the checkpoint's, not from a copy

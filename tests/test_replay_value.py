@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_dmwm.modules.actor_critic import make_value
-from torchrl_dmwm.objectives import replay_value_loss
+from torchrl_dmwm.objectives import make_slow_value, replay_value_loss
 
 
 def replay_batch(batch=3, length=6, terminated_at=None, generator=None):
@@ -28,11 +28,11 @@ def replay_batch(batch=3, length=6, terminated_at=None, generator=None):
     )
 
 
-def reference_loss(value, batch, gamma, lmbda):
+def reference_loss(value, batch, gamma, lmbda, bootstrap=None):
     """Per-t loop: R_t = r_{t+1} + γ (1 - term_{t+1}) ((1 - λ) v_{t+1} + λ R_{t+1})."""
     nxt = batch["next"]
     with torch.no_grad():
-        v = value(nxt.select("state", "belief").clone())["state_value"]
+        v = (bootstrap or value)(nxt.select("state", "belief").clone())["state_value"]
     reward, term = nxt["reward"], nxt["terminated"].float()
     length = batch.shape[-1]
     targets = [None] * (length - 1)
@@ -57,6 +57,21 @@ def test_matches_a_per_step_reference(terminated_at, lmbda):
     got = replay_value_loss(value, batch, gamma=0.9, lmbda=lmbda)
     expected = reference_loss(value, batch, gamma=0.9, lmbda=lmbda)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_a_bootstrap_network_gives_the_returns_their_values_and_gets_no_gradient():
+    torch.manual_seed(0)
+    value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+    slow = make_slow_value(make_value(state_dim=4, belief_dim=16, num_cells=16), decay=0.9)
+    batch = replay_batch(terminated_at=3)
+    got = replay_value_loss(value, batch, gamma=0.9, lmbda=0.95, bootstrap=slow)
+    expected = reference_loss(value, batch, gamma=0.9, lmbda=0.95, bootstrap=slow)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    own = replay_value_loss(value, batch, gamma=0.9, lmbda=0.95)
+    assert not torch.allclose(got, own)  # the two networks' values differ
+    got.backward()
+    assert all(p.grad is not None for p in value.parameters())
+    assert all(p.grad is None for p in slow.parameters())
 
 
 def test_returns_stay_inside_their_episode_when_a_slice_crosses_one():

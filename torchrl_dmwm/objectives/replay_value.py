@@ -24,6 +24,7 @@ def replay_value_loss(
     *,
     gamma: float,
     lmbda: float,
+    bootstrap: nn.Module | None = None,
     value_key="state_value",
     reward_key="reward",
     done_key="done",
@@ -34,16 +35,18 @@ def replay_value_loss(
     The states are the posteriors ``DMWMLoss`` writes to ``("next", "state" | "belief")`` of a
     ``[B, L]`` replay batch (``s_t`` after observation ``o_{t+1}``); the target of ``v(s_t)`` for
     ``t < L - 1`` is the λ-return of the real rewards ``("next", "reward")`` of the steps that
-    follow, bootstrapped with ``v`` (held out of the gradient) and cut at terminations
-    (TorchRL's ``td_lambda_return_estimate``). A slice may cross episodes: the last state of an
-    episode (``("next", done)`` set at ``t``) has no return inside its episode and is left out
-    of the mean, and the returns of the states before it stop at it.
+    follow, bootstrapped with ``v`` or ``bootstrap`` (held out of the gradient) and cut at
+    terminations (TorchRL's ``td_lambda_return_estimate``). A slice may cross episodes: the last
+    state of an episode (``("next", done)`` set at ``t``) has no return inside its episode and is
+    left out of the mean, and the returns of the states before it stop at it.
 
     Args:
         value: the value network (a TensorDict module writing ``value_key``).
         batch: the replay batch ``[B, L]`` after the world-model loss.
         gamma: discount.
         lmbda: λ of the returns.
+        bootstrap: the network whose values bootstrap the returns, e.g. the slow value of
+            :func:`~torchrl_dmwm.objectives.make_slow_value`; ``None`` bootstraps from ``value``.
         value_key: the entry ``value`` writes.
         reward_key: the reward under ``"next"`` (as ``DMWMLoss.set_keys(reward=...)``).
         done_key: the done flag under ``"next"``.
@@ -75,10 +78,14 @@ def replay_value_loss(
     reward, done = nxt.get(reward_key), nxt.get(done_key)
     terminated = nxt.get(terminated_key, done)
     with torch.no_grad():
+        if bootstrap is not None:
+            values_bootstrap = bootstrap(states.exclude(value_key)).get(value_key)
+        else:
+            values_bootstrap = values
         target = td_lambda_return_estimate(
             gamma,
             lmbda,
-            values[..., 1:, :].float(),
+            values_bootstrap[..., 1:, :].float(),
             reward[..., 1:, :].float(),
             done[..., 1:, :],
             terminated[..., 1:, :],
