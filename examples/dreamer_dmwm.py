@@ -681,6 +681,22 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
     return cfg, run_dir, None
 
 
+def save_hydra_record(cfg: DictConfig) -> None:
+    """Hydra's record of this call (``config.yaml``, ``hydra.yaml``, ``overrides.yaml``).
+
+    Written to ``<Hydra output dir>/.hydra`` as Hydra writes it, but only once
+    :func:`resolve_run` has accepted the run dir. The config turns Hydra's own writing off
+    (``hydra.output_subdir: null``): Hydra writes before the script runs, so a refused fresh
+    call into a run's dir would overwrite that run's record.
+    """
+    hydra_cfg = HydraConfig.instance().cfg
+    record = Path(hydra_cfg.hydra.runtime.output_dir) / ".hydra"
+    record.mkdir(parents=True, exist_ok=True)
+    nodes = {"config": cfg, "hydra": hydra_cfg, "overrides": hydra_cfg.hydra.overrides.task}
+    for name, node in nodes.items():
+        (record / f"{name}.yaml").write_text(OmegaConf.to_yaml(node), encoding="utf-8")
+
+
 def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     """Algorithm 1: seed episodes, then gradient steps, collection and evaluation."""
     if cfg.algo not in ALGOS:
@@ -986,8 +1002,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 @hydra.main(config_path="config", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point."""
-    cfg, run_dir, state = resolve_run(cfg)
-    result = train(cfg, run_dir, state)
+    resolved, run_dir, state = resolve_run(cfg)
+    save_hydra_record(cfg)
+    result = train(resolved, run_dir, state)
     print(json.dumps(result))
 
 

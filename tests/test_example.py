@@ -310,9 +310,18 @@ def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
 def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
     run_dir = tmp_path / "run"
     run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
-    written = {p: p.read_bytes() for p in (run_dir / "config.yaml", run_dir / "summary.json")}
-    stderr = run_failing(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
+    # the run's Hydra record is the call's: its overrides, the task config without hydra's
+    hydra_record = run_dir / ".hydra"
+    overrides = OmegaConf.load(hydra_record / "overrides.yaml")
+    assert list(overrides) == ["algo=dreamer", *TINY]  # hydra.* ones are in hydra.yaml
+    assert OmegaConf.load(hydra_record / "config.yaml").algo == "dreamer"
+    hydra_yaml = OmegaConf.load(hydra_record / "hydra.yaml")
+    assert hydra_yaml.hydra.runtime.output_dir == str(run_dir)
+    kept = [run_dir / "config.yaml", run_dir / "summary.json", run_dir / "dreamer_dmwm.log"]
+    written = {p: p.read_bytes() for p in [*kept, *hydra_record.iterdir()]}
+    stderr = run_failing(["algo=dmwm_ac", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
     assert f"{run_dir} already holds a run" in stderr
+    assert sorted(hydra_record.iterdir()) == sorted(p for p in written if p.parent == hydra_record)
     # the resume override may only extend the budgets
     stderr = run_failing([f"resume={run_dir}", "max_updates=3", "batch_size=4"], tmp_path)
     assert "resume: only total_env_steps, max_updates, progress, device can be" in stderr

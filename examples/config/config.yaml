@@ -11,5 +11,8 @@ hydra:
   sweep:
     dir: multirun/${now:%Y%m%d-%H%M%S}
     subdir: ${hydra.job.num}_${hydra.job.override_dirname}
+  # Hydra would write .hydra/ before the script can refuse a fresh run into a dir that holds
+  # one (overwriting that run's record); the script writes it once the run dir is checked
+  output_subdir: null
   job:
     chdir: false
