@@ -109,8 +109,8 @@ class ActorCriticConfig:
     # Not in the paper (DreamerV2's target critic, as an EMA): > 0 bootstraps the λ-returns of
     # the actor, the value and the replay value from an EMA of the value's weights with this
     # decay per update (objectives/slow_value.py). 0, the paper's, bootstraps from the value.
-    # 0.98 on cartpole-balance (cpu_long, κ 5, 50k, seeds 0-2): dreamer 959.4 ± 32.4 against
-    # 889.2 without, dmwm_ac 918.8 ± 79.4 against 873.4 (lower on seed 2).
+    # 0.98 on cartpole-balance (cpu_long, κ 5, 50k, seeds 0-3): dmwm_ac 935.1 ± 74.3 against
+    # 894.4 without, dreamer 923.6 ± 68.0 against 910.2; each lower on one seed of four.
     slow_value_decay: float = 0.0
     # Dreamer samples the prior state at every imagined step; false rolls the prior mean instead
     # (deterministic imagination, not in the paper). On state cartpole-balance it did worse than
