@@ -3,7 +3,7 @@ import warnings
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.data import Bounded
+from torchrl.data import Bounded, Unbounded
 from torchrl.envs import DreamerDecoder, GymEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type, step_mdp
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss
@@ -164,6 +164,31 @@ def test_wrong_action_shape_raises_value_error():
     start = env.reset(make_starts(3))
     with pytest.raises(ValueError, match=rf"'action' has shape \(3, {ACTION + 1}\), expected"):
         env.step(start.set("action", torch.zeros(3, ACTION + 1)))
+
+
+def test_out_of_bounds_actions_act_as_the_clipped_action():
+    wm = DMWMWorldModel((5,), ACTION, **SIZES)
+    spec = Bounded(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0]), (ACTION,))
+    starts = make_starts(3)
+    oob = torch.tensor([[5.0, -7.0], [-3.0, 1.5], [0.5, 9.0]])
+    clipped = torch.tensor([[1.0, -2.0], [-1.0, 1.5], [0.5, 2.0]])
+
+    def step(env, action):
+        return env.step(env.reset(starts.clone()).set("action", action))
+
+    env = DMWMImaginationEnv(wm, action_spec=spec, sample=False)
+    out, ref = step(env, oob.clone()), step(env, clipped)
+    for key in ("belief", "state", "reward"):
+        torch.testing.assert_close(out["next", key], ref["next", key], rtol=0, atol=0)
+    torch.testing.assert_close(out["action"], oob)  # the input keeps the action as given
+    # inside the bounds the action's gradient is untouched; beyond a bound it has no effect
+    action = torch.tensor([[0.5, 3.0]]).expand(3, ACTION).clone().requires_grad_()
+    step(env, action)["next", "belief"].sum().backward()
+    assert (action.grad[:, 0] != 0).all() and (action.grad[:, 1] == 0).all()
+    # an unbounded spec does not clip
+    free = DMWMImaginationEnv(wm, action_spec=Unbounded((ACTION,)), sample=False)
+    torch.testing.assert_close(step(free, clipped)["next", "belief"], ref["next", "belief"])
+    assert not torch.allclose(step(free, oob.clone())["next", "belief"], out["next", "belief"])
 
 
 def test_logic_consistency_refuses_a_linn_of_other_sizes():

@@ -91,7 +91,9 @@ class DMWMImaginationEnv(DreamerEnv):
     ``reset(td)`` starts from ``td``'s posterior ``"state"`` / ``"belief"`` (any batch shape:
     ``[N]`` starts or a whole ``[B, T]`` replay slice); ``step`` takes ``"action"`` and writes the
     prior's next ``"state"`` (sampled, or the prior mean with ``sample=False``) and
-    ``"belief"`` and the predicted ``"reward"`` under ``"next"``. With a continuation head the
+    ``"belief"`` and the predicted ``"reward"`` under ``"next"``. Actions outside a bounded action
+    spec are clipped to its bounds, as :func:`~torchrl_dmwm.envs.make_env`'s real envs clip them
+    (the step input keeps the action as given). With a continuation head the
     continuation probability ``"continuation"`` (TorchRL DreamerV3's key) is an observation;
     imagination never terminates unless ``terminate=True`` (then ``terminated`` is
     ``continuation < 0.5``). Keep ``terminate=False`` for ``DreamerActorLoss``: TorchRL's
@@ -224,6 +226,11 @@ class DMWMImaginationEnv(DreamerEnv):
                 else Unbounded(obs_shape, device=device)
             )
         self.action_spec = action_spec.expand(*shape, *action_spec.shape[-1:]).to(device)
+        self._action_bounds = (  # broadcast over any batch of starts
+            (action_spec.space.low.to(device), action_spec.space.high.to(device))
+            if isinstance(action_spec, Bounded)
+            else None
+        )
         self.observation_spec = Composite(observations, shape=shape, device=device)
         self.state_spec = Composite(latents, shape=shape, device=device)
         self.reward_spec = Unbounded((*shape, 1), device=device)
@@ -288,6 +295,8 @@ class DMWMImaginationEnv(DreamerEnv):
                 f"{type(self).__name__}: 'action' has shape {tuple(action.shape)}, expected "
                 f"{(*batch, self.action_dim)} (the batch size + the world model's action dim)."
             )
+        if self._action_bounds is not None:  # as the real envs: the clipped action acts
+            action = action.clamp(*self._action_bounds)
         prior_mean, _, prior_state, belief = prior_step(self.prior, state, belief, action)
         state = prior_state if self.sample else prior_mean
         out = self._latent_td(state, belief, batch)
