@@ -191,6 +191,21 @@ def test_out_of_bounds_actions_act_as_the_clipped_action():
     assert not torch.allclose(step(free, oob.clone())["next", "belief"], out["next", "belief"])
 
 
+def test_action_bounds_follow_set_specs_from_env_and_to():
+    env = DMWMImaginationEnv(make_world_model(), sample=False)
+    env.set_specs_from_env(
+        DMWMImaginationEnv(make_world_model(), action_spec=Bounded(-2.0, 2.0, (ACTION,)))
+    )
+    start = env.reset(make_starts(3))
+    inside = env.step(start.clone().set("action", torch.full((3, ACTION), 1.5)))
+    at_old_bound = env.step(start.clone().set("action", torch.ones(3, ACTION)))
+    assert not torch.allclose(inside["next", "belief"], at_old_bound["next", "belief"])
+    env.to("meta")  # every tensor the step reads moves with the env
+    assert env.action_spec.device.type == "meta"
+    assert {b.device.type for b in env.buffers()} == {"meta"}
+    assert {p.device.type for p in env.parameters()} == {"meta"}
+
+
 def test_logic_consistency_refuses_a_linn_of_other_sizes():
     wm = make_world_model()
     sizes = {"logic_dim": 8, "embed_hidden": 16, "op_hidden": 8, "depth": 2}

@@ -486,6 +486,22 @@ class TestTraining:
         with pytest.raises(ValueError, match="logic_optimizer must be one of"):
             DMWMOptimizers(loss, logic_optimizer="rmsprop")
 
+    @pytest.mark.parametrize("name", ["sgd", "adam"])
+    def test_logic_weight_zero_keeps_a_fixed_linn(self, name):
+        loss, wm, linn, _ = make_loss(logic_weight=0.0, feedback_imagination_weight=0.0)
+        optim = DMWMOptimizers(loss, logic_optimizer=name)  # with LINN weight decay 1e-5
+        linn_before = [p.clone() for p in linn.parameters()]
+        wm_before = [p.clone() for p in wm.parameters()]
+        for _ in range(3):
+            losses = loss(make_batch())
+            norms = optim.step(losses)
+        assert losses["loss_logic"] == 0 and not losses["loss_logic"].requires_grad
+        assert set(norms) == {"model"}
+        assert all(torch.equal(a, b) for a, b in zip(linn_before, linn.parameters(), strict=True))
+        # System 1 still trains, the fixed LINN's feedback included
+        assert losses["loss_feedback_posterior"].requires_grad
+        assert any(not torch.equal(a, b) for a, b in zip(wm_before, wm.parameters(), strict=True))
+
     def test_short_optimisation_lowers_every_loss_term(self):
         torch.manual_seed(0)
         loss, wm, linn, _ = make_loss(free_nats=0.0, imagination_horizon=4)

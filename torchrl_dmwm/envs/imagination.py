@@ -226,11 +226,10 @@ class DMWMImaginationEnv(DreamerEnv):
                 else Unbounded(obs_shape, device=device)
             )
         self.action_spec = action_spec.expand(*shape, *action_spec.shape[-1:]).to(device)
-        self._action_bounds = (  # broadcast over any batch of starts
-            (action_spec.space.low.to(device), action_spec.space.high.to(device))
-            if isinstance(action_spec, Bounded)
-            else None
-        )
+        bounded = isinstance(action_spec, Bounded)
+        # buffers, so that .to(device) moves them with the specs; broadcast over any batch
+        self.register_buffer("_action_low", action_spec.space.low.to(device) if bounded else None)
+        self.register_buffer("_action_high", action_spec.space.high.to(device) if bounded else None)
         self.observation_spec = Composite(observations, shape=shape, device=device)
         self.state_spec = Composite(latents, shape=shape, device=device)
         self.reward_spec = Unbounded((*shape, 1), device=device)
@@ -279,6 +278,9 @@ class DMWMImaginationEnv(DreamerEnv):
         holding only ``"state"`` / ``"belief"`` get the done flags (and continuation) that a reset
         writes, so every step of the rollout has the same keys. Inputs that already carry
         ``"done"`` are returned as they are (no partial resets, as in TorchRL's ``DreamerEnv``).
+        This env's own ``rollout`` only: a ``TransformedEnv`` around it (``LogicConsistency``)
+        calls ``EnvBase.maybe_reset``, so pass it ``env.reset(starts)``, as TorchRL's
+        ``DreamerActorLoss`` does.
         """
         if tensordict.get("done", None) is None:
             return self.reset(tensordict)
@@ -295,8 +297,8 @@ class DMWMImaginationEnv(DreamerEnv):
                 f"{type(self).__name__}: 'action' has shape {tuple(action.shape)}, expected "
                 f"{(*batch, self.action_dim)} (the batch size + the world model's action dim)."
             )
-        if self._action_bounds is not None:  # as the real envs: the clipped action acts
-            action = action.clamp(*self._action_bounds)
+        if self._action_low is not None:  # as the real envs: the clipped action acts
+            action = action.clamp(self._action_low, self._action_high)
         prior_mean, _, prior_state, belief = prior_step(self.prior, state, belief, action)
         state = prior_state if self.sample else prior_mean
         out = self._latent_td(state, belief, batch)

@@ -6,6 +6,7 @@ Paper §2.1 Eq. 2 (RSSM-S1 ELBO with dynamics / representation KL), §2.2 Eq. 12
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 from dataclasses import dataclass
@@ -93,7 +94,9 @@ class DMWMLoss(LossModule):
         reco_weight: weight of the reconstruction error.
         reward_weight: weight of the reward error.
         continue_weight: weight of the continuation BCE (models with a continuation head).
-        logic_weight: weight of LINN's own loss (``loss_logic`` and ``loss_logic_reg``).
+        logic_weight: weight of LINN's own loss (``loss_logic`` and ``loss_logic_reg``); at 0
+            those terms are detached and LINN stays as it is (a fixed, e.g. pretrained, System
+            2 for the feedback).
         feedback_posterior_weight: weight of the S2 → S1 logical ELBO term.
         feedback_imagination_weight: weight of the imagination feedback term.
         feedback_posterior_depth: chain depth of ``φ`` in the posterior feedback (and in
@@ -429,7 +432,10 @@ class DMWMLoss(LossModule):
         return out
 
     def _logic_losses(self, features: torch.Tensor, actions: torch.Tensor) -> dict:
-        s2 = self.linn.loss(features.detach(), actions.detach())
+        # logic_weight 0: a fixed System 2 (pretrained LINN as the feedback's judge); its
+        # terms stay detached, so that no optimiser (nor its weight decay) moves LINN
+        with torch.no_grad() if self.logic_weight == 0 else contextlib.nullcontext():
+            s2 = self.linn.loss(features.detach(), actions.detach())
         out = {
             "loss_logic": self.logic_weight * s2["loss_logic"],
             "loss_logic_reg": self.logic_weight * s2["loss_logic_reg"],
