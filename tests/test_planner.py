@@ -236,6 +236,22 @@ def test_a_planner_within_other_bounds_than_the_env_is_refused():
     make_policy(wm, bounded, pendulum, exploration_noise=0.0)  # the same bounds: accepted
 
 
+def test_actions_are_projected_on_the_bounds_the_env_has_now():
+    from torchrl.data import Bounded
+
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    imagination = DMWMImaginationEnv(wm)
+    planner = GradMPCPlanner(imagination, num_candidates=64, planning_horizon=2, optim_steps=0)
+    imagination.set_specs_from_env(DMWMImaginationEnv(wm, action_spec=Bounded(-2.0, 2.0, (1,))))
+    planner.init_std = 3.0  # draws beyond ±1 reach the ±2 bounds
+    torch.manual_seed(8)
+    action = planner(starts(64))["action"]
+    torch.testing.assert_close(action, planner._plan[..., 0, :])  # not clipped to ±1
+    assert action.abs().max() > 1 and action.abs().max() <= 2
+    with pytest.raises(AttributeError, match="set the env's action spec"):
+        planner.action_spec = Bounded(-1.0, 1.0, (1,))
+
+
 def test_an_episode_start_plans_from_z_zero_as_the_policy_steps():
     # with is_init the first imagined transition is f(0, h, a), whatever the posterior state
     planner, _ = make_planner(warm_start=False)

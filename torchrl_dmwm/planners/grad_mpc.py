@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.data import TensorSpec
 from torchrl.envs import EnvBase
 from torchrl.modules.planners import MPCPlannerBase
 
@@ -91,7 +92,7 @@ class GradMPCPlanner(MPCPlannerBase):
             ``ValueOperator`` of :func:`~torchrl_dmwm.modules.make_value` or its MLP (any
             ``nn.Module`` called with ``(state, belief)``; TorchRL's ``MLP`` concatenates them).
         warm_start: sample around the previous plan shifted by one step; the plan is dropped
-            where ``"is_init"`` is set and whenever the batch shape changes.
+            where ``"is_init"`` is set and whenever the batch shape or the device changes.
         optimizer: ``"adam"`` (Adam steps, ``step_sizes`` as its learning rates) or ``"sgd"``
             (the paper's plain step ``a ← a + η ∇R``, ascent sign).
         keep_best: score every iterate and keep each candidate's best (the scores come with
@@ -206,6 +207,25 @@ class GradMPCPlanner(MPCPlannerBase):
         imagination = DMWMImaginationEnv.from_world_model(world_model, env)
         return cls(imagination, value=value, **options)
 
+    @property
+    def action_spec(self) -> TensorSpec:
+        """The imagination env's action spec, read at each call.
+
+        Actions are projected on the bounds the env has now (``set_specs_from_env`` may come
+        after the planner is built), the bounds the candidates were optimised in.
+        """
+        return self.env.action_spec
+
+    @action_spec.setter
+    def action_spec(self, spec: TensorSpec) -> None:
+        # MPCPlannerBase.__init__ stores env.action_spec; any other spec would plan in one set
+        # of bounds and project on another
+        if spec is not self.env.action_spec:
+            raise AttributeError(
+                "GradMPCPlanner.action_spec is its imagination env's: set the env's action spec "
+                "(DMWMImaginationEnv.set_specs_from_env) instead."
+            )
+
     def reset_plan(self) -> None:
         """Forget the warm-start plan (e.g. between evaluation episodes)."""
         self._plan = None
@@ -271,10 +291,11 @@ class GradMPCPlanner(MPCPlannerBase):
         shape = (*batch, self.num_candidates, self.planning_horizon, *spec.shape[-1:])
         is_init = tensordict.get("is_init", None)
         mean = centre.expand(*batch, 1, *shape[-2:])
-        if self.warm_start and self._plan is not None and self._plan.shape[:-2] == batch:
-            shifted = torch.cat(
-                [self._plan[..., 1:, :], centre.expand_as(self._plan[..., :1, :])], -2
-            )
+        previous = self._plan
+        if previous is not None and (previous.shape[:-2] != batch or previous.device != low.device):
+            previous = None  # another batch, or the planner was moved: start afresh
+        if self.warm_start and previous is not None:
+            shifted = torch.cat([previous[..., 1:, :], centre.expand_as(previous[..., :1, :])], -2)
             if is_init is not None:  # a new episode: no plan to carry on
                 shifted = torch.where(is_init.bool().reshape(*batch, 1, 1), centre, shifted)
             mean = shifted.unsqueeze(-3)
