@@ -342,6 +342,14 @@ class TestBadInput:
         bad["is_init"][0, 2] = True
         with pytest.raises(ValueError, match="episode boundary"):
             loss(bad)
+        bad = batch.clone()
+        bad["is_init"] = bad["is_init"].squeeze(-1)  # [B, T]: read along the batch otherwise
+        with pytest.raises(ValueError, match=r"'is_init' has shape \(3, 6\), expected \(3, 6, 1\)"):
+            loss(bad)
+        bad = batch.clone()
+        bad["next", "reward"] = bad["next", "reward"].double()  # DMControl's, untransformed
+        with pytest.raises(TypeError, match="is torch.float64.*DoubleToFloat"):
+            loss(bad)
         # slices of one trajectory each pass; a [T, B] reshape of the sampled slices does not
         slices = batch[:2].clone()  # 2 slices of 6 steps, flat as the buffer samples them
         slices["collector", "traj_ids"] = torch.arange(2)[:, None].expand(2, 6)

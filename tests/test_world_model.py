@@ -234,6 +234,8 @@ class TestWorldModel:
             DMWMWorldModel((5,), 2, belief_dim=8, hidden_dim=16)
         with pytest.raises(ValueError, match="64x64"):
             DMWMWorldModel((3, 32, 32), 2)
+        with pytest.raises(ValueError, match=r"\(64, 64, 3\), channels last.*ToTensorImage"):
+            DMWMWorldModel((64, 64, 3), 2)  # a TorchRL pixel env before ToTensorImage
         # float64 observations (a gym env without DoubleToFloat) or actions are named
         for key in (("next", "observation"), "action"):
             bad = td.clone()

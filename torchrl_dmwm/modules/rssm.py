@@ -103,6 +103,11 @@ class RSSMPosteriorRollout(TensorDictModuleBase):
         reset = None
         if self.reset_key is not None:
             reset = tensordict.get(self.reset_key, None)
+        if reset is not None and reset.shape != (*tensordict.shape, 1):
+            raise ValueError(
+                f"{name}: {self.reset_key!r} has shape {tuple(reset.shape)}, expected "
+                f"{(*tensordict.shape, 1)} (the batch size + (1,), as TorchRL's envs write it)."
+            )
         *batch, steps = tensordict.batch_size
         state_dim = self.prior.state_dim
         belief_dim = self.prior.rnn_hidden_dim

@@ -135,6 +135,12 @@ class DMWMWorldModel(WorldModelWrapper):
                 f"the pixel encoder's embedding is 32 * cnn_channels = {32 * cnn_channels}, "
                 f"but embedding_dim={embedding_dim}; change one of them."
             )
+        if pixels and tuple(obs_shape[:2]) == (64, 64) and obs_shape[2] in (1, 3):
+            raise ValueError(
+                f"the pixel observation has shape {tuple(obs_shape)}, channels last: the conv "
+                f"encoder/decoder needs [C, 64, 64] (TorchRL's ToTensorImage transform permutes "
+                f"them)."
+            )
         if pixels and tuple(obs_shape[1:]) != (64, 64):
             raise ValueError(
                 f"the Dreamer-v1 conv encoder/decoder needs 64x64 images, got {tuple(obs_shape)}."

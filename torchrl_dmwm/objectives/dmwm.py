@@ -379,6 +379,13 @@ class DMWMLoss(LossModule):
                 f"DMWMLoss: ('next', {keys.reward!r}) has shape {tuple(reward.shape)}, expected "
                 f"{(*tensordict.shape, 1)}."
             )
+        dtype = next(self.world_model.parameters()).dtype
+        if reward.dtype != dtype:
+            raise TypeError(
+                f"DMWMLoss: ('next', {keys.reward!r}) is {reward.dtype}, the world model's "
+                f"parameters {dtype} (a float64 reward, as DMControl's, needs TorchRL's "
+                f"DoubleToFloat transform)."
+            )
         if self.check_finite:
             for key in required:
                 value = tensordict.get(key)
