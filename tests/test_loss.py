@@ -178,6 +178,22 @@ class TestLossTerms:
         assert all(p.requires_grad for p in linn.parameters())  # unfrozen afterwards
         assert all(p.requires_grad for p in actor.parameters())
 
+    def test_a_partial_freeze_of_linn_and_the_actor_is_kept(self):
+        loss, wm, linn, actor = make_loss(free_nats=0.0)
+        # the first parameter of each frozen (TorchRL's hold_out_net reads only that one)
+        frozen = [next(linn.parameters()), next(actor.parameters())]
+        for param in frozen:
+            param.requires_grad_(False)
+        out = loss(make_batch())
+        (out["loss_feedback_posterior"] + out["loss_feedback_imagination"]).backward()
+        # the feedback terms are still held out of the modules' trainable parameters ...
+        assert all(p.grad is None for p in linn.parameters())
+        assert all(p.grad is None for p in actor.parameters())
+        # ... and afterwards the frozen ones stay frozen, the others trainable
+        for module in (linn, actor):
+            flags = [p.requires_grad for p in module.parameters()]
+            assert flags[0] is False and all(flags[1:])
+
     @pytest.mark.parametrize("term", ["loss_logic", "loss_logic_reg"])
     def test_logic_terms_reach_only_linn(self, term):
         loss, wm, linn, actor = make_loss()

@@ -21,7 +21,6 @@ from torch.nn import functional as F
 from torchrl.data import Composite
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
-from torchrl.objectives.utils import hold_out_net
 
 from torchrl_dmwm.modules.logic import LINN
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
@@ -41,6 +40,24 @@ def _reset_module(module: nn.Module) -> None:
     for sub in reversed(list(module.modules())):
         if sub is not module and hasattr(sub, "reset_parameters"):
             sub.reset_parameters()
+
+
+@contextlib.contextmanager
+def _held_out(module: nn.Module):
+    """Hold ``module``'s trainable parameters out of the graph, then restore exactly those.
+
+    TorchRL's ``hold_out_net`` reads the first parameter's ``requires_grad`` only and sets every
+    flag back to ``True``: it would undo a partial freeze (e.g. a pretrained LINN embedding) and
+    skip the hold-out when the first parameter is the frozen one.
+    """
+    trainable = [p for p in module.parameters() if p.requires_grad]
+    for param in trainable:
+        param.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for param in trainable:
+            param.requires_grad_(True)
 
 
 class DMWMLoss(LossModule):
@@ -451,7 +468,7 @@ class DMWMLoss(LossModule):
         for name, value in s2.items():
             if name.startswith("r") or name.startswith("logic_"):
                 out[f"logic_{name}" if name.startswith("r") else name] = value
-        with hold_out_net(self.linn):
+        with _held_out(self.linn):
             phi = self.linn.implication(
                 features, actions.detach(), depth=self.feedback_posterior_depth
             )
@@ -474,7 +491,7 @@ class DMWMLoss(LossModule):
             state, belief = state[index], belief[index]
         features, actions = [torch.cat([belief, state], -1)], []
         prior = self.world_model.prior
-        with hold_out_net(self.actor), set_exploration_type(ExplorationType.RANDOM):
+        with _held_out(self.actor), set_exploration_type(ExplorationType.RANDOM):
             for _ in range(self.imagination_horizon):
                 with torch.no_grad():
                     td = TensorDict(
@@ -486,7 +503,7 @@ class DMWMLoss(LossModule):
                 features.append(torch.cat([belief, state], -1))
         features = torch.stack(features, -2)
         actions = torch.stack(actions, -2)
-        with hold_out_net(self.linn):
+        with _held_out(self.linn):
             # Eq. 12 alone: the negatives train LINN's discrimination, not System 1
             logic = self.linn.logic_loss(features, actions, negatives=0)
         return {
