@@ -12,6 +12,7 @@ from the command line, e.g.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
@@ -176,7 +177,13 @@ def hydra_output_dir(resume: str | None, fresh: str, time: str) -> str:
     A resume trains into the run it continues; its Hydra record (``.hydra/``, the job log) is
     kept inside that run, not in a stray new run dir.
     """
-    return f"{resume}/resumes/{time}" if resume else fresh
+    if not resume:
+        return fresh
+    checkpoint = Path(resume) / "checkpoints" / "last.pt"
+    if not checkpoint.is_file():  # refused before Hydra makes the dir and its job log
+        hint = " (resume= takes the run dir, not the file)" if Path(resume).is_file() else ""
+        raise FileNotFoundError(f"resume: no {checkpoint}{hint}.")
+    return f"{resume}/resumes/{time}"
 
 
 def register_configs() -> None:

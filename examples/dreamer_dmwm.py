@@ -69,6 +69,7 @@ from torchrl_dmwm.envs import (  # noqa: E402
     default_action_repeat,
 )
 from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
+from torchrl_dmwm.evaluation.metrics import sorted_horizons  # noqa: E402
 from torchrl_dmwm.evaluation.runs import BEST_CHECKPOINT_FILE, CHECKPOINT_FILE  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import (  # noqa: E402
@@ -597,6 +598,8 @@ def write_summary(run_dir, cfg, counters, eval_history, wall_time):
 
 RESUME_OVERRIDES = ("resume", "total_env_steps", "max_updates", "progress", "device")
 RESUME_STATE = ("agent", "optimizers", "counters", "eval_history", "rng", "config")
+# what a run writes into its dir: a fresh run refuses a dir holding any of them
+RUN_ENTRIES = ("checkpoints", "replay", "logs", "summary.json", "config.yaml")
 
 
 def check_replay_on_disk(replay_dir: Path, metadata: dict[str, bytes]) -> None:
@@ -664,7 +667,8 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
         for key in set(RESUME_OVERRIDES[1:]) & set(overrides):  # the others keep the run's
             saved[key] = cfg[key]
         env_steps, updates = state["counters"]["env_steps"], state["counters"]["updates"]
-        if env_steps >= saved.total_env_steps or updates >= (saved.max_updates or math.inf):
+        max_updates = math.inf if saved.max_updates is None else saved.max_updates
+        if env_steps >= saved.total_env_steps or updates >= max_updates:
             raise ValueError(
                 f"resume: the run is done ({env_steps} env steps, {updates} updates); pass a "
                 f"larger total_env_steps= (now {saved.total_env_steps}) or max_updates= "
@@ -672,13 +676,31 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
             )
         return saved, run_dir, state
     run_dir = Path(HydraConfig.get().runtime.output_dir)
-    if (run_dir / CHECKPOINT_FILE).exists() or (run_dir / "replay").exists():
+    if found := [name for name in RUN_ENTRIES if (run_dir / name).exists()]:
         raise FileExistsError(
-            f"{run_dir} already holds a run (checkpoints/ or replay/): pick a new hydra.run.dir, "
-            f"or continue it with resume={run_dir} if it has a checkpoint."
+            f"{run_dir} already holds a run ({', '.join(found)}): pick a new hydra.run.dir, or "
+            f"continue it with resume={run_dir} if it has a checkpoint."
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     return cfg, run_dir, None
+
+
+def claim_run_dir(run_dir: Path) -> None:
+    """Make a fresh run's ``checkpoints/`` before its first write.
+
+    Of two runs started into one dir at once (the same default dir in the same second), only
+    one goes on.
+
+    Raises:
+        FileExistsError: another run made it first.
+    """
+    try:
+        (run_dir / CHECKPOINT_FILE.parent).mkdir()
+    except FileExistsError:
+        raise FileExistsError(
+            f"{run_dir} was taken by another run started at the same time: pick a new "
+            f"hydra.run.dir."
+        ) from None
 
 
 def save_hydra_record(cfg: DictConfig) -> None:
@@ -731,6 +753,15 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
             f"actor_critic.slow_value_decay={cfg.actor_critic.slow_value_decay}: must be in "
             f"[0, 1) (0: the λ-returns bootstrap from the value itself)."
         )
+    if cfg.total_env_steps < 1 or (cfg.max_updates is not None and cfg.max_updates < 1):
+        raise ValueError(
+            f"total_env_steps={cfg.total_env_steps}, max_updates={cfg.max_updates}: the budgets "
+            f"must be >= 1 (max_updates=null: no limit)."
+        )
+    try:  # checked before any training: the first evaluation would fail otherwise
+        sorted_horizons(cfg.consistency_horizons)
+    except ValueError as error:
+        raise ValueError(f"consistency_horizons={cfg.consistency_horizons}: {error}") from None
     if cfg.seed_episodes < 0 or cfg.pretrain_updates < 0:
         raise ValueError(
             f"seed_episodes={cfg.seed_episodes}, pretrain_updates={cfg.pretrain_updates}: "
@@ -815,6 +846,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     )
     optimizers = {"model": model_optim, **build_actor_critic_optimizers(cfg, agent)}
 
+    if state is None:
+        claim_run_dir(run_dir)
     replay_buffer = build_replay_buffer(cfg, run_dir)
     counters = {"env_steps": 0, "episodes": 0, "updates": 0, "wall_time_s": 0.0}
     eval_history: list[dict] = []

@@ -328,7 +328,38 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
     assert "batch_size=4" in stderr
     stderr = run_failing([f"resume={run_dir}", "max_updates=2"], tmp_path)
     assert "resume: the run is done (" in stderr and "2 updates" in stderr
+    # a mistyped run dir, or the checkpoint file for the dir: refused before Hydra writes
+    stderr = run_failing([f"resume={tmp_path / 'typo'}"], tmp_path)
+    assert f"resume: no {tmp_path / 'typo' / 'checkpoints' / 'last.pt'}" in stderr
+    assert not (tmp_path / "typo").exists()
+    stderr = run_failing([f"resume={run_dir / 'checkpoints' / 'last.pt'}"], tmp_path)
+    assert "(resume= takes the run dir, not the file)" in stderr
     assert all(p.read_bytes() == content for p, content in written.items())
+    # a finished run whose checkpoints and replay were deleted is still a run
+    cleared = tmp_path / "cleared"
+    cleared.mkdir()
+    (cleared / "summary.json").write_bytes(written[run_dir / "summary.json"])
+    stderr = run_failing(["algo=dreamer", f"hydra.run.dir={cleared}", *TINY], tmp_path)
+    assert f"{cleared} already holds a run (summary.json)" in stderr
+    assert sorted(p.name for p in cleared.iterdir()) == ["dreamer_dmwm.log", "summary.json"]
+
+
+def test_bad_budgets_and_horizons_are_refused_before_the_run_dir_is_claimed(tmp_path, script):
+    refusals = {
+        "consistency_horizons=[]": "consistency_horizons=[]: horizons must be positive ints",
+        "max_updates=0": "max_updates=0: the budgets must be >= 1",
+        "total_env_steps=-5": "total_env_steps=-5, max_updates=2: the budgets must be >= 1",
+    }
+    for bad, message in refusals.items():
+        run_dir = tmp_path / bad.split("=")[0]
+        args = [a for a in TINY if a.split("=")[0] != bad.split("=")[0]]
+        stderr = run_failing(["algo=dreamer", f"hydra.run.dir={run_dir}", *args, bad], tmp_path)
+        assert message in stderr, stderr[-2000:]
+        assert not (run_dir / "checkpoints").exists()  # the corrected call may use the dir
+    # two fresh runs into one dir: the second to claim it is refused
+    script.claim_run_dir(tmp_path)
+    with pytest.raises(FileExistsError, match="taken by another run started at the same time"):
+        script.claim_run_dir(tmp_path)
 
 
 def test_a_resume_from_a_checkpoint_that_is_not_the_runs_is_refused_untouched(tmp_path):
