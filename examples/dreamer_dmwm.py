@@ -208,8 +208,9 @@ def build_collector(
 ):
     """One episode per batch; random actions for the seed episodes (Algorithm 1).
 
-    ``env`` is the single collector's env; ``multi_async`` workers build their own, worker ``i``
-    seeded ``seed + i``, with the policy's recurrent-state primer like ``env``; they keep their
+    ``env`` is the single collector's env; ``multi_async`` workers build their own, with the
+    policy's recurrent-state primer like ``env``, seeded (env, torch and numpy) from ``seed`` by
+    ``MultiAsyncCollector.set_seed``, so that ``seed=`` reproduces their episodes; they keep their
     own copy of the weights, refreshed by ``update_policy_weights_()`` after each round of
     updates (not the trainer's weights read in place, mid-update). The envs step on the CPU and
     the policy acts on ``device`` (TorchRL's collectors move the data between them); episodes
@@ -226,7 +227,7 @@ def build_collector(
             worker_env.append_transform(primer.clone())
             return worker_env
 
-        return MultiAsyncCollector(
+        collector = MultiAsyncCollector(
             [functools.partial(make_worker_env, worker) for worker in range(cfg.num_workers)],
             policy,
             frames_per_batch=frames_per_episode,
@@ -235,6 +236,10 @@ def build_collector(
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **devices,
         )
+        # the workers' own torch / numpy RNGs (seed-episode actions, exploration noise,
+        # posterior samples) and envs, from ``seed``: TorchRL's per-worker "seed" message
+        collector.set_seed(seed)
+        return collector
     return Collector(
         env,
         policy,

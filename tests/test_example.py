@@ -294,6 +294,16 @@ def test_multi_async_collector_smoke_run(tmp_path):
     run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *workers], tmp_path)
     summary, _ = check_run_dir(run_dir, "dreamer")
     assert summary["episodes"] == 2 and summary["replay_transitions"] == 2 * 12
+    # seed= reproduces the workers' episodes (their random actions included), in whichever
+    # order the workers deliver them
+    again = tmp_path / "again"
+    run(["algo=dreamer", f"hydra.run.dir={again}", *TINY, *workers], tmp_path)
+
+    def episodes(path):
+        actions = TensorDict.load_memmap(path / "replay" / "storage")["action"][: 2 * 12]
+        return sorted(actions.reshape(2, -1).tolist())
+
+    assert episodes(run_dir) == episodes(again)
 
 
 def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
