@@ -68,9 +68,17 @@ from torchrl_dmwm.envs import (  # noqa: E402
     LogicConsistency,
     default_action_repeat,
 )
-from torchrl_dmwm.evaluation import consistency_by_horizon, imagination_video  # noqa: E402
+from torchrl_dmwm.evaluation import (  # noqa: E402
+    consistency_by_horizon,
+    imagination_video,
+    stack_episodes,
+)
 from torchrl_dmwm.evaluation.metrics import sorted_horizons  # noqa: E402
-from torchrl_dmwm.evaluation.runs import BEST_CHECKPOINT_FILE, CHECKPOINT_FILE  # noqa: E402
+from torchrl_dmwm.evaluation.runs import (  # noqa: E402
+    BEST_CHECKPOINT_FILE,
+    CHECKPOINT_FILE,
+    write_text_atomic,
+)
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import (  # noqa: E402
     imagined_actor_entropy,
@@ -443,8 +451,8 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
             for _ in range(cfg.eval_episodes)
         ]
     returns = torch.stack([ep["next", "reward"].sum() for ep in episodes])
-    length = min(ep.shape[0] for ep in episodes)
-    stacked = torch.stack([ep[:length] for ep in episodes])
+    # episodes that end early (gym, MyoSuite) are padded and masked, not cut to the shortest
+    stacked = stack_episodes(episodes)
     by_h = consistency_by_horizon(agent, stacked, horizons=tuple(cfg.consistency_horizons))
     metrics = {
         "return_mean": returns.mean().item(),
@@ -579,7 +587,7 @@ def write_summary(run_dir, cfg, counters, eval_history, wall_time):
         "consistency_by_horizon": eval_history[-1]["consistency"] if eval_history else {},
         "eval_history": eval_history,
     }
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text_atomic(run_dir / "summary.json", json.dumps(summary, indent=2))
     if eval_history:
         import matplotlib
 
@@ -883,7 +891,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         logs = run_dir / "logs"
         if cfg.logger == "csv" and (aside := set_aside_rows_after(logs, counters["env_steps"])):
             print(f"resume: csv rows logged after the checkpoint moved to {aside}")
-    OmegaConf.save(cfg, run_dir / "config.yaml")  # once the run is built (and its state restored)
+    # once the run is built (and its state restored)
+    write_text_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg))
 
     logger = build_logger(cfg, run_dir, state.get("logger") if state is not None else None)
     if state is not None and cfg.logger == "tensorboard":
@@ -942,7 +951,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
         log({f"eval/consistency_h{h}": c for h, c in result["consistency"].items()})
         if cfg.video and logger is not None:
             # the first eval episode, real (left) and imagined open-loop from 5 steps (right)
-            video = imagination_video(agent.world_model, episodes[0], context=5)
+            context = min(5, episodes[0].shape[0])  # an episode may end within 5 steps
+            video = imagination_video(agent.world_model, episodes[0], context=context)
             video = video[None].cpu()
             logger.log_video("eval/real_vs_imagined", video, step=counters["env_steps"])
 

@@ -36,7 +36,7 @@ from torchrl_dmwm.evaluation import (
 )
 from torchrl_dmwm.evaluation.metrics import _spread
 from torchrl_dmwm.evaluation.report import FIGURES, _return_curve, main
-from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint
+from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint, write_text_atomic
 from torchrl_dmwm.modules.observation import postprocess_pixels, preprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
 from torchrl_dmwm.modules.world_model import DMWMWorldModel
@@ -640,3 +640,13 @@ class TestRuns:
         np.testing.assert_array_equal(curve["mean"], [1, 2, 3])
         np.testing.assert_array_equal(curve["std"][:2], [0, 0])
         assert math.isnan(curve["std"][2])  # only the first seed reaches step 3
+
+
+def test_write_text_atomic_leaves_the_previous_file_whole_on_a_failed_write(tmp_path):
+    path = tmp_path / "summary.json"
+    write_text_atomic(path, '{"final_return": 1.0}')
+    assert json.loads(path.read_text()) == {"final_return": 1.0}
+    with pytest.raises(UnicodeEncodeError):
+        write_text_atomic(path, '{"final_return": "\ud800"}')  # cannot be encoded: the write fails
+    assert json.loads(path.read_text()) == {"final_return": 1.0}
+    assert [p.name for p in tmp_path.iterdir()] == ["summary.json"]  # no temporary file left

@@ -669,3 +669,30 @@ def test_the_slow_value_is_checkpointed_and_resumed(tmp_path):
     run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
     resumed = torch.load(ckpt_path, weights_only=False)["slow_value"]
     assert int(resumed["n_averaged"]) == 3  # it went on from the checkpoint's, not from a copy
+
+
+def test_evaluation_scores_episodes_that_end_early_in_full(script):
+    from torchrl_dmwm import make_env, make_policy
+    from torchrl_dmwm.evaluation import collect_episodes, consistency_by_horizon, stack_episodes
+
+    torch.manual_seed(0)
+    env = make_env("cartpole-swingup", seed=1, action_repeat=8, max_episode_steps=12)
+    sizes = dict(belief_dim=16, hidden_dim=16, state_dim=4, embedding_dim=16)
+    agent = DMWMAgent.from_env(env, world_model=sizes, linn=dict(logic_dim=8, depth=3))
+    policy = make_policy(agent.world_model, agent.actor, agent.action_spec, exploration_noise=0)
+    full = collect_episodes(env, policy, 1)[0]
+    episodes = [full, full[:4]]  # the second ended after 4 steps (a gym task's termination)
+
+    class Replay:  # the eval env, giving back those episodes
+        def __init__(self):
+            self.left = list(episodes)
+
+        def rollout(self, *args, **kwargs):
+            return self.left.pop(0)
+
+    cfg = OmegaConf.create({"eval_episodes": 2, "consistency_horizons": [3, 6]})
+    metrics, _ = script.evaluate(cfg, agent, policy, Replay(), 12)
+    expected = consistency_by_horizon(agent, stack_episodes(episodes), (3, 6))
+    assert metrics["consistency"] == {str(h): mean for h, (mean, _) in expected.items()}
+    returns = torch.stack([ep["next", "reward"].sum() for ep in episodes])
+    assert metrics["return_mean"] == pytest.approx(returns.mean().item())

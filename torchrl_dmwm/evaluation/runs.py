@@ -63,6 +63,7 @@ __all__ = [
     "checkpoint_planner",
     "play_checkpoint",
     "run_fields",
+    "write_text_atomic",
 ]
 
 CHECKPOINT_FILE = Path("checkpoints") / "last.pt"
@@ -185,10 +186,17 @@ def _stamp(path: Path) -> dict:
     return {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
 
 
-def _write_json(path: Path, data: dict) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, then rename it to ``path``.
+
+    A crash or a full disk mid-write leaves the previous file whole, never a truncated one.
+    """
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def checkpoint_env(checkpoint: dict, seed: int):
@@ -418,5 +426,5 @@ def evaluate_run(
             result["heatmap_file"] = HEATMAP_FILE
             result["heatmap_source"] = "imagination"
     result["wall_time_s"] = time.perf_counter() - start_time
-    _write_json(run_dir / EVALUATION_FILE, result)
+    write_text_atomic(run_dir / EVALUATION_FILE, json.dumps(result, indent=2))
     return {**result, "heatmap": heatmap}
