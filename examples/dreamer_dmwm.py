@@ -29,6 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (tor
 import copy  # noqa: E402
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
+import itertools  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import random  # noqa: E402
@@ -504,13 +505,17 @@ def restore_best_checkpoint(run_dir: Path, best: dict | None, env_steps: int) ->
 
     A ``best.pt`` written after that checkpoint (the run was killed between an evaluation and
     its checkpoint) is from steps the resumed run discards: it is set aside as
-    ``best_after_checkpoint_<env_steps>.pt``, not lost, and the checkpoint's own best written.
+    ``best_after_checkpoint_<env_steps>.pt`` (``..._2.pt`` … when that exists), not lost, and
+    the checkpoint's own best written.
     """
     path = run_dir / BEST_CHECKPOINT_FILE
     if path.exists():
         on_disk = torch.load(path, map_location="cpu", weights_only=False)
         if best is None or on_disk["eval"]["env_steps"] != best["eval"]["env_steps"]:
             aside = path.with_name(f"best_after_checkpoint_{env_steps}.pt")
+            copies = itertools.count(2)  # a second interrupted resume of one checkpoint
+            while aside.exists():
+                aside = path.with_name(f"best_after_checkpoint_{env_steps}_{next(copies)}.pt")
             os.replace(path, aside)
             print(f"resume: {BEST_CHECKPOINT_FILE} of a later evaluation moved to {aside}")
     if best is not None and not path.exists():

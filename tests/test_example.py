@@ -696,3 +696,20 @@ def test_evaluation_scores_episodes_that_end_early_in_full(script):
     assert metrics["consistency"] == {str(h): mean for h, (mean, _) in expected.items()}
     returns = torch.stack([ep["next", "reward"].sum() for ep in episodes])
     assert metrics["return_mean"] == pytest.approx(returns.mean().item())
+
+
+def test_resumes_of_one_checkpoint_set_each_later_best_aside(tmp_path, script):
+    (tmp_path / "checkpoints").mkdir()
+    best_path = tmp_path / "checkpoints" / "best.pt"
+    at_checkpoint = {"eval": {"env_steps": 100, "return_mean": 1.0}}
+    for later in (200, 300):  # each resumed run was killed after a better evaluation
+        torch.save({"eval": {"env_steps": later, "return_mean": 2.0}}, best_path)
+        script.restore_best_checkpoint(tmp_path, at_checkpoint, 100)
+        assert torch.load(best_path, weights_only=False) == at_checkpoint
+    asides = sorted((tmp_path / "checkpoints").glob("best_after_checkpoint_100*.pt"))
+    steps = [torch.load(p, weights_only=False)["eval"]["env_steps"] for p in asides]
+    assert [p.name for p in asides] == [
+        "best_after_checkpoint_100.pt",
+        "best_after_checkpoint_100_2.pt",
+    ]
+    assert steps == [200, 300]
