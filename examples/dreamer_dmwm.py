@@ -464,13 +464,16 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
 
 
 def save_atomic(state: dict, path: Path) -> None:
-    """``torch.save`` to a temporary file, then rename it to ``path``.
+    """``torch.save`` to a temporary file, flushed to disk, then renamed to ``path``.
 
-    A crash mid-write never leaves a broken checkpoint.
+    A crash mid-write (or a power loss after the rename) never leaves a broken checkpoint.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
+    with open(tmp, "wb") as file:
+        torch.save(state, file)
+        file.flush()
+        os.fsync(file.fileno())
     os.replace(tmp, path)
 
 

@@ -189,11 +189,15 @@ def _stamp(path: Path) -> dict:
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to a temporary file beside ``path``, then rename it to ``path``.
 
-    A crash or a full disk mid-write leaves the previous file whole, never a truncated one.
+    A crash or a full disk mid-write leaves the previous file whole, never a truncated one; the
+    text is flushed to disk before the rename.
     """
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
+        with open(tmp, "w", encoding="utf-8") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
