@@ -294,8 +294,8 @@ def test_multi_async_collector_smoke_run(tmp_path):
     run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *workers], tmp_path)
     summary, _ = check_run_dir(run_dir, "dreamer")
     assert summary["episodes"] == 2 and summary["replay_transitions"] == 2 * 12
-    # seed= reproduces the workers' episodes (their random actions included), in whichever
-    # order the workers deliver them
+    # seed= reproduces the workers' episodes (random actions: each worker's first episode is
+    # a seed episode), in whichever order the workers deliver them
     again = tmp_path / "again"
     run(["algo=dreamer", f"hydra.run.dir={again}", *TINY, *workers], tmp_path)
 
