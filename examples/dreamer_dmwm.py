@@ -219,11 +219,11 @@ def build_collector(
 
     ``env`` is the single collector's env; ``multi_async`` workers build their own, with the
     policy's recurrent-state primer like ``env``, seeded (env, torch and numpy) from ``seed`` by
-    ``MultiAsyncCollector.set_seed``, so that ``seed=`` reproduces their episodes; they keep their
-    own copy of the weights, refreshed by ``update_policy_weights_()`` after each round of
-    updates (not the trainer's weights read in place, mid-update). The envs step on the CPU and
-    the policy acts on ``device`` (TorchRL's collectors move the data between them); episodes
-    are stored on the CPU, where the replay buffer is.
+    ``MultiAsyncCollector.set_seed``, so that ``seed=`` reproduces their seed episodes; they
+    keep their own copy of the weights, refreshed by ``update_policy_weights_()`` after each
+    round of updates (not the trainer's weights read in place, mid-update). The envs step on the
+    CPU and the policy acts on ``device`` (TorchRL's collectors move the data between them);
+    episodes are stored on the CPU, where the replay buffer is.
     """
     devices = dict(env_device="cpu", policy_device=device, storing_device="cpu")
     if cfg.collector == "multi_async":
