@@ -64,6 +64,7 @@ from torchrl_dmwm import (  # noqa: E402
     make_policy,
 )
 from torchrl_dmwm.agent import read_checkpoint  # noqa: E402
+from torchrl_dmwm.atomic_files import atomic_open, write_text_atomic  # noqa: E402
 from torchrl_dmwm.envs import (  # noqa: E402
     DMWMImaginationEnv,
     LogicConsistency,
@@ -75,11 +76,7 @@ from torchrl_dmwm.evaluation import (  # noqa: E402
     stack_episodes,
 )
 from torchrl_dmwm.evaluation.metrics import sorted_horizons  # noqa: E402
-from torchrl_dmwm.evaluation.runs import (  # noqa: E402
-    BEST_CHECKPOINT_FILE,
-    CHECKPOINT_FILE,
-    write_text_atomic,
-)
+from torchrl_dmwm.evaluation.runs import BEST_CHECKPOINT_FILE, CHECKPOINT_FILE  # noqa: E402
 from torchrl_dmwm.hardware import cpu_description, cpu_has_native_bf16  # noqa: E402
 from torchrl_dmwm.objectives import (  # noqa: E402
     imagined_actor_entropy,
@@ -464,17 +461,13 @@ def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, li
 
 
 def save_atomic(state: dict, path: Path) -> None:
-    """``torch.save`` to a temporary file, flushed to disk, then renamed to ``path``.
+    """``torch.save`` to ``path`` through ``atomic_open``.
 
     A crash mid-write (or a power loss after the rename) never leaves a broken checkpoint.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as file:
+    with atomic_open(path, "wb") as file:
         torch.save(state, file)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(tmp, path)
 
 
 def checkpoint_env_info(cfg) -> dict:

@@ -13,6 +13,7 @@ from tensordict import TensorDict
 
 from torchrl_dmwm import GradMPCPlanner
 from torchrl_dmwm.agent import DMWMAgent
+from torchrl_dmwm.atomic_files import write_text_atomic
 from torchrl_dmwm.envs import DMWMImaginationEnv, make_env
 from torchrl_dmwm.evaluation import (
     EVALUATION_FILE,
@@ -36,7 +37,7 @@ from torchrl_dmwm.evaluation import (
 )
 from torchrl_dmwm.evaluation.metrics import _spread
 from torchrl_dmwm.evaluation.report import FIGURES, _return_curve, main
-from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint, write_text_atomic
+from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint
 from torchrl_dmwm.modules.observation import postprocess_pixels, preprocess_pixels
 from torchrl_dmwm.modules.policy import make_policy
 from torchrl_dmwm.modules.world_model import DMWMWorldModel

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from torchrl_dmwm.atomic_files import write_text_atomic
+
 
 def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
     """Move the csv scalar rows logged after ``step`` out of the run's logs.
@@ -54,9 +56,7 @@ def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
         aside.parent.mkdir(parents=True, exist_ok=True)
         with aside.open("a") as file:  # a second interrupted resume adds to the same file
             file.writelines(later)
-        tmp = path.with_suffix(".csv.tmp")
-        tmp.write_text("".join(kept))
-        tmp.replace(path)  # atomic: the log is either the old or the trimmed file
+        write_text_atomic(path, "".join(kept))  # the log is either the old or the trimmed file
         moved = True
     return aside_dir if moved else None
 

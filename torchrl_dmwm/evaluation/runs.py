@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType
 
+from torchrl_dmwm.atomic_files import write_text_atomic
 from torchrl_dmwm.evaluation.episodes import collect_episodes, episode_returns
 from torchrl_dmwm.evaluation.metrics import (
     DEFAULT_HORIZONS,
@@ -63,7 +64,6 @@ __all__ = [
     "checkpoint_planner",
     "play_checkpoint",
     "run_fields",
-    "write_text_atomic",
 ]
 
 CHECKPOINT_FILE = Path("checkpoints") / "last.pt"
@@ -184,23 +184,6 @@ def _env_kwargs(env_info: dict) -> dict:
 def _stamp(path: Path) -> dict:
     stat = path.stat()
     return {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, then rename it to ``path``.
-
-    A crash or a full disk mid-write leaves the previous file whole, never a truncated one; the
-    text is flushed to disk before the rename.
-    """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w", encoding="utf-8") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def checkpoint_env(checkpoint: dict, seed: int):
