@@ -26,7 +26,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (torchrl.envs does)
 
+import contextlib  # noqa: E402
 import copy  # noqa: E402
+import fcntl  # noqa: E402
 import functools  # noqa: E402
 import importlib.util  # noqa: E402
 import itertools  # noqa: E402
@@ -614,6 +616,7 @@ RESUME_OVERRIDES = ("resume", "total_env_steps", "max_updates", "progress", "dev
 RESUME_STATE = ("agent", "optimizers", "counters", "eval_history", "rng", "config")
 # what a run writes into its dir: a fresh run refuses a dir holding any of them
 RUN_ENTRIES = ("checkpoints", "replay", "logs", "summary.json", "config.yaml")
+RUN_LOCK = ".lock"  # held by the process training into the run dir; holds its pid
 
 
 def check_replay_on_disk(replay_dir: Path, metadata: dict[str, bytes]) -> None:
@@ -715,6 +718,32 @@ def claim_run_dir(run_dir: Path) -> None:
             f"{run_dir} was taken by another run started at the same time: pick a new "
             f"hydra.run.dir."
         ) from None
+
+
+@contextlib.contextmanager
+def hold_run_dir(run_dir: Path):
+    """Hold ``run_dir`` while this process trains into it (an exclusive ``flock``).
+
+    A second process into the same run (``resume=`` started twice, a scheduler requeueing a
+    job that still runs) is refused before it touches the replay data, logs or checkpoints.
+    The lock goes with the process, so a killed run leaves nothing to clean up.
+
+    Raises:
+        RuntimeError: another process holds the run dir.
+    """
+    with open(run_dir / RUN_LOCK, "a+", encoding="utf-8") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.seek(0)
+            raise RuntimeError(
+                f"{run_dir} is in use by another process (pid {lock.read().strip() or '?'}): "
+                f"wait for it to end, or stop it, before training into it."
+            ) from None
+        lock.truncate(0)
+        lock.write(f"{os.getpid()}\n")
+        lock.flush()
+        yield
 
 
 def save_hydra_record(cfg: DictConfig) -> None:
@@ -1052,8 +1081,9 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 def main(cfg: DictConfig) -> None:
     """Hydra entry point."""
     resolved, run_dir, state = resolve_run(cfg)
-    save_hydra_record(cfg)
-    result = train(resolved, run_dir, state)
+    with hold_run_dir(run_dir):
+        save_hydra_record(cfg)
+        result = train(resolved, run_dir, state)
     print(json.dumps(result))
 
 

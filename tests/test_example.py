@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -317,7 +318,7 @@ def test_pretrain_updates_run_once_after_the_seed_episodes(tmp_path):
     assert summary["episodes"] == 2 and summary["updates"] == (1 + 3) + 1
 
 
-def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
+def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path, script):
     run_dir = tmp_path / "run"
     run(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
     # the run's Hydra record is the call's: its overrides, the task config without hydra's
@@ -344,6 +345,10 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path):
     assert not (tmp_path / "typo").exists()
     stderr = run_failing([f"resume={run_dir / 'checkpoints' / 'last.pt'}"], tmp_path)
     assert "(resume= takes the run dir, not the file)" in stderr
+    # a resume while another process trains into the run (here: this one holds it)
+    with script.hold_run_dir(run_dir):
+        stderr = run_failing([f"resume={run_dir}", "max_updates=3"], tmp_path)
+    assert f"{run_dir} is in use by another process (pid {os.getpid()})" in stderr
     assert all(p.read_bytes() == content for p, content in written.items())
     # a finished run whose checkpoints and replay were deleted is still a run
     cleared = tmp_path / "cleared"
