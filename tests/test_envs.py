@@ -425,11 +425,14 @@ def test_gym_action_repeat_uses_frame_skip():
 
 
 def test_device_passed_through():
-    env = make_env("cartpole-swingup", device="cpu")
-    assert env.device == torch.device("cpu")
-    assert env.base_env.device == torch.device("cpu")
-    assert env.reset()["observation"].device == torch.device("cpu")
-    assert make_env("gym:Pendulum-v1", device=torch.device("cpu")).device == torch.device("cpu")
+    # "cpu:0" is not the default "cpu" (an index): an env that ignored the argument differs
+    cpu0 = torch.device("cpu", 0)
+    assert cpu0 != torch.device("cpu") and make_env("cartpole-swingup").device != cpu0
+    env = make_env("cartpole-swingup", device="cpu:0")
+    assert env.device == cpu0 and env.base_env.device == cpu0
+    assert env.reset()["observation"].device.type == "cpu"
+    gym = make_env("gym:Pendulum-v1", device=cpu0)
+    assert gym.device == cpu0 and gym.base_env.device == cpu0
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -35,7 +35,7 @@ from torchrl_dmwm.evaluation import (
     regulariser_satisfaction,
     stack_episodes,
 )
-from torchrl_dmwm.evaluation.metrics import _spread
+from torchrl_dmwm.evaluation.metrics import _posterior_starts, _spread, imagine
 from torchrl_dmwm.evaluation.report import FIGURES, _return_curve, main
 from torchrl_dmwm.evaluation.runs import checkpoint_planner, play_checkpoint
 from torchrl_dmwm.modules.observation import postprocess_pixels, preprocess_pixels
@@ -123,6 +123,21 @@ class TestMetrics:
         alone = consistency_per_episode(agent, episodes, (5,), starts_per_episode=4)
         assert per_episode[5].shape == (3,)
         torch.testing.assert_close(per_episode[5], alone[5])
+        # the score of H = 5: C(phi^alpha) over the first 5 imagined steps from each start, in
+        # LINN's deterministic order, averaged over an episode's 4 starts
+        state, belief = _posterior_starts(agent.world_model, episodes, 4)
+        generator = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            features, actions = imagine(
+                agent.world_model, agent.actor, state, belief, 5, generator=generator
+            )
+            agent.linn.eval()
+            chain = agent.linn.consistency(features, actions)
+            agent.linn.train()
+        torch.testing.assert_close(alone[5], chain.mean(-1).reshape(3, 4).mean(-1))
+        # ... at the chain depth asked for
+        shallow = consistency_per_episode(agent, episodes, (5,), starts_per_episode=4, depth=0)
+        assert not torch.allclose(shallow[5], alone[5])
         # reproducible and restores the training flags
         agent.train()
         again = consistency_by_horizon(agent, episodes, (2, 5, 40), starts_per_episode=4)

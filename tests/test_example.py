@@ -160,7 +160,21 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     assert (aside / "kl.csv").read_text() == f"{summary['env_steps'] + 10_000},123.0\n"
     assert resumed["updates"] == 3
     # a budget not passed again is the run's own (TINY's), not the preset's default
-    resumed_config = torch.load(ckpt_path, weights_only=False)["config"]
+    after = torch.load(ckpt_path, weights_only=False)
+    resumed_config = after["config"]
+    # the networks and optimisers were reloaded, not rebuilt: Adam counts on from 2 to 3, and
+    # one update moves System 1 by about its learning rate (1e-3), not a fresh init's distance
+    for name, steps in {"actor": 3, "value": 3}.items():
+        assert all(s["step"] == steps for s in after["optimizers"][name]["state"].values())
+    model_steps = after["optimizers"]["model"]["model"]["state"].values()
+    assert model_steps and all(s["step"] == 3 for s in model_steps)
+    before_weights, after_weights = ckpt["agent"]["state_dict"], after["agent"]["state_dict"]
+    moved = [
+        (after_weights[k] - before_weights[k]).abs().max().item()
+        for k in before_weights
+        if k.startswith("world_model.") and before_weights[k].is_floating_point()
+    ]
+    assert 0 < max(moved) < 0.01
     assert resumed_config["total_env_steps"] == 100000 and resumed_config["max_updates"] == 3
     assert (ckpt["config"]["device"], resumed_config["device"]) == ("auto", "cpu")
     # Hydra's record of the resume is kept in the run, not in a new run dir under the cwd
@@ -500,6 +514,29 @@ def test_linn_entries_reach_the_agent(script):
     assert linn.and_op.deterministic and linn.or_op.deterministic
     linn = script.build_agent(default, env).linn
     assert (linn.kappa, linn.negatives_from, linn.and_op.deterministic) == (1.0, "batch", False)
+
+
+def test_dmwm_gd_acts_with_the_configured_planner_and_dmwm_ac_with_the_actor(script):
+    pytest.importorskip("gymnasium")
+    from dmwm_config import register_configs
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_dmwm import make_env
+    from torchrl_dmwm.planners import GradMPCPlanner
+
+    register_configs()
+    env = make_env("gym:Pendulum-v1")
+    planner_entries = ["planner.horizon=3", "planner.candidates=8", "planner.iterations=2"]
+    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
+        gd = compose("config", overrides=["algo=dmwm_gd", *planner_entries])
+        ac = compose("config", overrides=planner_entries)
+    agent = script.build_agent(gd, env)
+    planner = script.build_acting(gd, agent, env)
+    assert isinstance(planner, GradMPCPlanner)
+    assert (planner.planning_horizon, planner.num_candidates, planner.optim_steps) == (3, 8, 2)
+    assert planner.gamma == gd.actor_critic.gamma and planner.value is not None
+    assert planner.env.prior is agent.world_model.prior  # plans in the agent's world model
+    assert script.build_acting(ac, agent, env) is agent.actor
 
 
 def test_world_model_weights_and_the_feedback_reach_the_loss(script):

@@ -166,6 +166,25 @@ def test_wrong_action_shape_raises_value_error():
         env.step(start.set("action", torch.zeros(3, ACTION + 1)))
 
 
+@pytest.mark.parametrize("sample", [False, True])
+def test_a_step_is_the_prior_step_and_the_reward_of_its_next_latent(sample):
+    wm = make_world_model()
+    env = DMWMImaginationEnv(wm, sample=sample)
+    starts, action = make_starts(3), torch.rand(3, ACTION) * 2 - 1
+    torch.manual_seed(0)
+    out = env.step(env.reset(starts.clone()).set("action", action))["next"]
+    torch.manual_seed(0)
+    with torch.no_grad():
+        mean, _, sampled, belief = wm.prior(starts["state"], starts["belief"], action)
+    state = sampled if sample else mean
+    torch.testing.assert_close(out["belief"], belief)
+    torch.testing.assert_close(out["state"], state)
+    with torch.no_grad():
+        reward = wm.reward_net(state, belief)
+    torch.testing.assert_close(out["reward"], reward)
+    assert not torch.allclose(reward, wm.reward_net(starts["state"], starts["belief"]))
+
+
 def test_out_of_bounds_actions_act_as_the_clipped_action():
     wm = DMWMWorldModel((5,), ACTION, **SIZES)
     spec = Bounded(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 2.0]), (ACTION,))

@@ -210,19 +210,26 @@ class TestLossTerms:
         assert batch["next", "belief"].shape == (3, 6, 16)
         assert not batch["next", "state"].requires_grad
 
-    def test_weights_scale_their_terms(self):
+    @pytest.mark.parametrize("weight", ALL_WEIGHTS)
+    def test_each_weight_scales_its_own_terms_only(self, weight):
+        terms = {
+            "logic_weight": {"loss_logic", "loss_logic_reg"},
+            "feedback_posterior_weight": {"loss_feedback_posterior"},
+            "feedback_imagination_weight": {"loss_feedback_imagination"},
+        }.get(weight, {f"loss_model_{weight.removesuffix('_weight')}"})
         batch = make_batch()
-        torch.manual_seed(0)
-        base, *_ = make_loss(free_nats=0.0)
-        torch.manual_seed(0)
-        doubled, *_ = make_loss(free_nats=0.0, **{w: 2.0 for w in ALL_WEIGHTS})
-        torch.manual_seed(1)
-        out_base = base(batch)
-        torch.manual_seed(1)
-        out_doubled = doubled(batch)
-        for key in out_base.keys():
-            if key.startswith("loss_"):
-                torch.testing.assert_close(out_doubled[key], 2 * out_base[key], msg=key)
+        outs = []
+        for scale in (1.0, 2.0):
+            torch.manual_seed(0)
+            loss, *_ = make_loss(free_nats=0.0, **{weight: 0.7 * scale})
+            torch.manual_seed(1)
+            outs.append(loss(batch))
+        losses = {k for k in outs[0].keys() if k.startswith("loss_")}
+        assert terms <= losses
+        for key in losses:
+            expected = 2 * outs[0][key] if key in terms else outs[0][key]
+            torch.testing.assert_close(outs[1][key], expected, msg=key)
+            assert outs[0][key] != 0, key
 
     def test_zero_weights_zero_terms(self):
         loss, *_ = make_loss(**{w: 0.0 for w in ALL_WEIGHTS})
@@ -234,9 +241,13 @@ class TestLossTerms:
         assert "loss_feedback_imagination" not in out.keys()
 
     def test_baseline_still_trains_and_measures_linn(self):
-        loss, *_ = make_loss(feedback_posterior_weight=0.0, feedback_imagination_weight=0.0)
+        loss, wm, linn, _ = make_loss(
+            feedback_posterior_weight=0.0, feedback_imagination_weight=0.0
+        )
         out = loss(make_batch())
-        assert out["loss_logic"] > 0
+        # System 2 trains on the posterior features; nothing of it flows back into System 1
+        (out["loss_logic"] + out["loss_logic_reg"] + out["loss_feedback_posterior"]).backward()
+        assert touched(linn) and not touched(wm)
         assert out["loss_feedback_posterior"] == 0
         assert 0 < out["consistency_posterior"] < 1
         assert "loss_feedback_imagination" not in out.keys()
@@ -259,6 +270,55 @@ class TestLossTerms:
     def test_negative_posterior_feedback_depth_raises(self):
         with pytest.raises(ValueError, match="feedback_posterior_depth must be >= 0"):
             make_loss(feedback_posterior_depth=-1)
+
+    @pytest.mark.parametrize("starts", [None, 5])
+    def test_imagination_feedback_rolls_the_prior_from_posterior_starts(self, starts, monkeypatch):
+        loss, wm, linn, _ = make_loss(imagination_horizon=4, imagination_starts=starts)
+        seen = {}
+        logic_loss = linn.logic_loss
+
+        def spy(features, actions, **kwargs):
+            seen.update(features=features.detach(), actions=actions, **kwargs)
+            return logic_loss(features, actions, **kwargs)
+
+        monkeypatch.setattr(linn, "logic_loss", spy)
+        batch = make_batch()  # 3 x 6 posterior states
+        out = loss(batch)
+        n = 18 if starts is None else starts
+        features, actions = seen["features"], seen["actions"]
+        assert features.shape == (n, 4 + 1, wm.feature_dim) and actions.shape == (n, 4, 2)
+        assert seen["negatives"] == 0  # Eq. 12 alone
+        # the rollouts start from distinct posterior states of the batch
+        posterior = torch.cat([batch["next", "belief"], batch["next", "state"]], -1).flatten(0, 1)
+        matches = (features[:, 0, None] == posterior[None]).all(-1)
+        assert (matches.sum(1) == 1).all() and matches.any(0).sum() == n
+        # each step is the prior's under the actor's action (the belief is deterministic)
+        belief, state = features.split([16, 4], -1)
+        with torch.no_grad():
+            for t in range(4):
+                next_belief = wm.prior(state[:, t], belief[:, t], actions[:, t])[3]
+                torch.testing.assert_close(next_belief, belief[:, t + 1])
+        assert actions.abs().max() <= 1 and actions.std() > 0
+        assert out["loss_feedback_imagination"].requires_grad
+
+    def test_continuation_head_learns_not_terminated(self):
+        wm = DMWMWorldModel((5,), 2, continuation=True, **SIZES)
+        linn = LINN(wm.feature_dim, 2, logic_dim=8, embed_hidden=16, op_hidden=8, depth=3)
+        loss = DMWMLoss(wm, linn, continue_weight=0.5)
+        batch = make_batch()
+        batch["next", "terminated"][0, -1] = True
+        out = loss(batch)
+        with torch.no_grad():  # the head on the posterior the loss wrote back
+            logits = wm.continue_net(batch["next", "state"], batch["next", "belief"])
+        target = torch.ones_like(logits)
+        target[0, -1] = 0
+        expected = 0.5 * torch.nn.functional.binary_cross_entropy_with_logits(logits, target)
+        torch.testing.assert_close(out["loss_model_continue"], expected)
+        out["loss_model_continue"].backward()
+        assert touched(wm.continue_net) and not touched(linn) and not touched(wm.decoder)
+        del batch["next", "terminated"]
+        with pytest.raises(KeyError, match="continuation head but the batch has no"):
+            loss(batch)
 
     def test_free_nats_clamp(self):
         loss, wm, *_ = make_loss(free_nats=1e4)
@@ -462,9 +522,30 @@ class TestTraining:
             "actor": actor,
         }
         before = {name: [p.clone() for p in m.parameters()] for name, m in parts.items()}
-        norms = optim.step(loss(make_batch()))
-        assert set(norms) == {"model", "logic", "transition"}
-        assert all(v > 0 for v in norms.values())
+        losses = loss(make_batch())
+        # each group's norm is that of its own terms' gradient over its own parameters
+        terms = {
+            "model": [k for k in losses.keys() if k.startswith("loss_model_")]
+            + ["loss_feedback_posterior"],
+            "logic": ["loss_logic", "loss_logic_reg"],
+            "transition": ["loss_feedback_imagination"],
+        }
+        params = {
+            "model": list(wm.parameters()),
+            "logic": list(linn.parameters()),
+            "transition": list(wm.transition_parameters()),
+        }
+        expected = {}
+        for group, names in terms.items():
+            grads = torch.autograd.grad(
+                sum(losses[n] for n in names), params[group], allow_unused=True, retain_graph=True
+            )
+            expected[group] = torch.linalg.vector_norm(
+                torch.stack([torch.linalg.vector_norm(g) for g in grads if g is not None])
+            ).item()
+        norms = optim.step(losses)
+        assert norms == pytest.approx(expected, rel=1e-5)
+        assert len(params["model"]) > len(params["transition"]) > 0
 
         def moved(name):
             return any(
@@ -475,6 +556,18 @@ class TestTraining:
         assert moved("encoder") and moved("prior") and moved("decoder") and moved("linn")
         assert not moved("actor")
         assert all(p.grad is None for p in loss.parameters())
+
+    def test_optimizers_clip_each_group_to_grad_clip(self):
+        loss, _, linn, _ = make_loss()
+        # SGD at lr 1 without weight decay: each LINN step is minus its clipped gradient
+        optim = DMWMOptimizers(
+            loss, logic_optimizer="sgd", logic_lr=1.0, logic_weight_decay=0.0, grad_clip=1e-3
+        )
+        before = torch.nn.utils.parameters_to_vector(linn.parameters()).clone()
+        norms = optim.step(loss(make_batch()))
+        moved = torch.nn.utils.parameters_to_vector(linn.parameters()) - before
+        assert norms["logic"] > 1e-2  # the clip bites
+        torch.testing.assert_close(torch.linalg.vector_norm(moved).item(), 1e-3, rtol=1e-3, atol=0)
 
     def test_optimizers_refuse_losses_they_cannot_step(self):
         loss, *_ = make_loss()

@@ -162,6 +162,25 @@ class TestGradMPC:
         assert (rollout["belief"][1:].abs().sum(-1) > 0).all()
 
 
+def test_imagined_return_discounts_rewards_and_the_bootstrap_value():
+    from torchrl_dmwm.modules.actor_critic import make_value
+
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    value = make_value(state_dim=4, belief_dim=16, num_cells=8)
+    with torch.no_grad():  # constant heads: reward c = 2, value v = 5
+        for head, constant in ((wm.reward_net[-1], 2.0), (value.module[-1], 5.0)):
+            head.weight.zero_()
+            head.bias.fill_(constant)
+    gamma, horizon = 0.9, 5
+    planner = GradMPCPlanner(
+        DMWMImaginationEnv(wm), planning_horizon=horizon, num_candidates=4, gamma=gamma, value=value
+    )
+    td = starts(3)
+    returns = planner.imagined_return(td["state"], td["belief"], torch.rand(3, horizon, 1))
+    expected = 2.0 * (1 - gamma**horizon) / (1 - gamma) + gamma**horizon * 5.0
+    torch.testing.assert_close(returns, torch.full((3,), expected))
+
+
 def test_value_bootstrap_accepts_the_value_operator_or_its_mlp():
     from tensordict.nn import TensorDictModule
 

@@ -53,6 +53,20 @@ class TestPolicy:
         assert "encoded_latents" not in data.keys()
         assert data["action"].abs().max() <= 2.0  # Pendulum bounds
 
+    def test_the_posterior_reads_the_observation(self):
+        env, wm, policy = make_setup()
+        td = env.reset()
+        td["belief"] = torch.randn_like(td["belief"]).tanh()
+        other = td.clone()
+        other["observation"] = td["observation"] + 1.0
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            states = [policy(t.clone())["state"] for t in (td, other)]
+            wm.encoder.eval()
+            embedding = wm.encoder(td["observation"])[0]
+            mean = wm.posterior(td["belief"], embedding)[0]
+        torch.testing.assert_close(states[0], mean)
+        assert (states[0] - states[1]).abs().max() > 1e-3
+
     def test_noise_only_when_exploring_and_actions_clipped(self):
         env, _, policy = make_setup(exploration_noise=10.0)
         td = env.reset()
