@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded, Unbounded
-from torchrl.envs import DreamerDecoder, GymEnv, TransformedEnv
+from torchrl.envs import DreamerDecoder, GymEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type, step_mdp
 from torchrl.objectives import DreamerActorLoss, DreamerValueLoss
 
@@ -127,13 +127,39 @@ def test_env_device_is_the_world_models_and_a_different_one_is_refused():
 
 
 def test_terminate_from_continuation_head():
-    env = DMWMImaginationEnv(make_world_model(continuation=True), terminate=True)
+    wm = make_world_model(continuation=True)
+    env = DMWMImaginationEnv(wm, terminate=True)
     data = env.rollout(
         4, auto_reset=False, tensordict=env.reset(make_starts(16)), break_when_any_done=False
     )
     cont = data["next", "continuation"]
     assert ((cont >= 0) & (cont <= 1)).all()
-    assert torch.equal(data["next", "terminated"], cont < 0.5)
+    # terminated where the head says so, and from then on (a terminated episode stays so)
+    terminated = data["next", "terminated"]
+    assert terminated[:, 0].any() and not terminated[:, 0].all()
+    assert torch.equal(terminated[:, 0], cont[:, 0] < 0.5)
+    torch.testing.assert_close(terminated[:, 1:], (cont[:, 1:] < 0.5) | terminated[:, :-1])
+    assert torch.equal(data["next", "done"], terminated)
+    # inside a TransformedEnv, TorchRL's rollout would reset the terminated elements alone
+    counted = TransformedEnv(env, StepCounter())
+    with pytest.raises(NotImplementedError, match="a partial reset .* has no start to imagine"):
+        counted.rollout(
+            4,
+            auto_reset=False,
+            tensordict=counted.reset(make_starts(16)),
+            break_when_any_done=False,
+        )
+    # ... or step the unfinished ones alone, which LogicConsistency's window cannot follow
+    linn = make_linn(wm)
+    scored = TransformedEnv(env, LogicConsistency(linn))
+    with pytest.raises(RuntimeError, match="partial steps .* are not supported"):
+        scored.rollout(
+            4,
+            auto_reset=False,
+            tensordict=scored.reset(make_starts(16)),
+            break_when_any_done=False,
+            break_when_all_done=True,
+        )
     with pytest.raises(ValueError, match="continuation head"):
         DMWMImaginationEnv(make_world_model(), terminate=True)
 
@@ -200,6 +226,10 @@ def test_out_of_bounds_actions_act_as_the_clipped_action():
     for key in ("belief", "state", "reward"):
         torch.testing.assert_close(out["next", key], ref["next", key], rtol=0, atol=0)
     torch.testing.assert_close(out["action"], oob)  # the input keeps the action as given
+    # System 2 scores the transition with the action that acted
+    scored = TransformedEnv(env, LogicConsistency(make_linn(wm)))
+    consistency = [step(scored, a)["next", "logic", "consistency"] for a in (oob.clone(), clipped)]
+    torch.testing.assert_close(consistency[0], consistency[1], rtol=0, atol=0)
     # inside the bounds the action's gradient is untouched; beyond a bound it has no effect
     action = torch.tensor([[0.5, 3.0]]).expand(3, ACTION).clone().requires_grad_()
     step(env, action)["next", "belief"].sum().backward()
@@ -556,6 +586,9 @@ def test_decode_vector_observations():
     torch.testing.assert_close(full[:, 1:], decoded)
     # chunks are put back in order (equal up to the GEMM's batch-size rounding)
     torch.testing.assert_close(decode_imagination(wm, data, chunk=5), decoded)
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="chunk must be an int >= 1 or None"):
+            decode_imagination(wm, data, chunk=bad)
 
 
 @pytest.mark.pixels

@@ -181,6 +181,35 @@ def test_imagined_return_discounts_rewards_and_the_bootstrap_value():
     torch.testing.assert_close(returns, torch.full((3,), expected))
 
 
+def test_an_unbounded_action_spec_plans_around_zero_with_unit_width():
+    from torchrl.data import Unbounded
+
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    env = DMWMImaginationEnv(wm, action_spec=Unbounded((1,)))  # bounds: finfo's extremes
+    planner = GradMPCPlanner(env, planning_horizon=3, num_candidates=64, optim_steps=0)
+    torch.manual_seed(0)
+    planner(starts(4))
+    plan = planner._plan
+    assert torch.isfinite(plan).all() and plan.abs().max() < 3  # init_std 0.3 x width 1
+    assert plan.std() > 0.05
+
+
+def test_float64_action_bounds_plan_and_act_in_the_models_float32():
+    from torchrl.data import Bounded
+
+    wm = DMWMWorldModel((5,), 1, **SIZES)
+    spec = Bounded(-0.3, 0.3, (1,), dtype=torch.float64)  # an env without DoubleToFloat
+    env = DMWMImaginationEnv(wm, action_spec=spec)
+    assert env.action_spec.dtype == torch.float32
+    td = starts(2)
+    stepped = env.step(env.reset(td.clone()).set("action", torch.full((2, 1), 0.5)))
+    assert stepped["next", "state"].dtype == torch.float32
+    planner = GradMPCPlanner(env, planning_horizon=3, num_candidates=4, optim_steps=2)
+    action = planner(td.clone())["action"]
+    assert action.dtype == torch.float32 and action.abs().max() <= 0.3
+    make_policy(wm, planner, spec)  # the float64 bounds are the planner's float32 ones
+
+
 def test_value_bootstrap_accepts_the_value_operator_or_its_mlp():
     from tensordict.nn import TensorDictModule
 
@@ -285,6 +314,7 @@ def test_an_episode_start_plans_from_z_zero_as_the_policy_steps():
         plans.append(planner._plan)
     torch.testing.assert_close(plans[0][0], plans[1][0])  # the episode start: the same plan
     assert not torch.allclose(plans[0][1], plans[1][1])  # mid-episode: the state counts
+    assert "is_init" in planner.in_keys  # read without warm start too: declared
 
 
 def test_candidates_centre_on_bounds_that_are_not_centred_on_zero():

@@ -63,6 +63,8 @@ def decode_imagination(
         else the decoded float vectors ``[..., T, obs_dim]``.
     """
     name = "decode_imagination"
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"{name}: chunk must be an int >= 1 or None, got {chunk!r}.")
     if rollout.ndim < 1:
         raise ValueError(f"{name}: expected a [..., T] rollout, got batch size [].")
     state = _require(rollout, ("next", "state"), name, "rollout")
@@ -72,11 +74,11 @@ def decode_imagination(
         belief = torch.cat([_require(rollout, "belief", name, "rollout")[..., :1, :], belief], -2)
     lead = state.shape[:-1]
     state, belief = state.reshape(-1, state.shape[-1]), belief.reshape(-1, belief.shape[-1])
-    step = chunk if chunk else state.shape[0]
+    step = chunk or max(state.shape[0], 1)
     with torch.no_grad():
         frames = [
             world_model.decoder(state[i : i + step], belief[i : i + step])
-            for i in range(0, state.shape[0], max(step, 1))
+            for i in range(0, state.shape[0], step)
         ]
     out = torch.cat(frames) if frames else state.new_zeros(0, *world_model.obs_shape)
     out = out.reshape(*lead, *out.shape[1:])
@@ -211,6 +213,9 @@ class DMWMImaginationEnv(DreamerEnv):
                 f"action spec has shape {tuple(action_spec.shape)}, but the world model takes "
                 f"{self.action_dim}-dim actions."
             )
+        # the model's dtype: float64 bounds (an env without DoubleToFloat) would promote the
+        # clipped actions, and the planner's candidates, past the float32 prior
+        action_spec = action_spec.to(next(self.prior.parameters()).dtype)
         latents = {
             "state": Unbounded((*shape, self.state_dim), device=device),
             "belief": Unbounded((*shape, self.belief_dim), device=device),
@@ -267,6 +272,12 @@ class DMWMImaginationEnv(DreamerEnv):
             state = torch.zeros(*batch, self.state_dim, device=self.device)
             belief = torch.zeros(*batch, self.belief_dim, device=self.device)
         else:
+            if "_reset" in tensordict.keys() and "state" not in tensordict.keys():
+                raise NotImplementedError(
+                    f"{type(self).__name__}: a partial reset (the '_reset' mask of a rollout "
+                    f"that goes on past a termination) has no start to imagine from: roll out "
+                    f"with break_when_any_done=True, or build the env with terminate=False."
+                )
             batch = tensordict.batch_size
             state, belief = self._check_latents(tensordict, "start")
         return self._latent_td(state, belief, batch)
@@ -286,6 +297,12 @@ class DMWMImaginationEnv(DreamerEnv):
             return self.reset(tensordict)
         return tensordict
 
+    def clip_action(self, action: torch.Tensor) -> torch.Tensor:
+        """The action that acts: clipped to the action spec's bounds, as the real envs clip it."""
+        if self._action_low is None:
+            return action
+        return action.clamp(self._action_low, self._action_high)
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state, belief = self._check_latents(tensordict, "step input")
         action = tensordict.get("action", None)
@@ -297,14 +314,16 @@ class DMWMImaginationEnv(DreamerEnv):
                 f"{type(self).__name__}: 'action' has shape {tuple(action.shape)}, expected "
                 f"{(*batch, self.action_dim)} (the batch size + the world model's action dim)."
             )
-        if self._action_low is not None:  # as the real envs: the clipped action acts
-            action = action.clamp(self._action_low, self._action_high)
+        action = self.clip_action(action)
         prior_mean, _, prior_state, belief = prior_step(self.prior, state, belief, action)
         state = prior_state if self.sample else prior_mean
         out = self._latent_td(state, belief, batch)
         out.set("reward", self.reward_net(state, belief).float())
         if self.terminate:
             terminated = out.get("continuation") < 0.5
+            done = tensordict.get("done", None)
+            if done is not None:  # a terminated imagined episode stays terminated
+                terminated = terminated | done
             out.set("terminated", terminated)
             out.set("done", terminated.clone())
         return out

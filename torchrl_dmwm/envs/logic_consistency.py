@@ -32,6 +32,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_dmwm.envs.fused_consistency import FusedConsistency
+from torchrl_dmwm.envs.imagination import DMWMImaginationEnv
 from torchrl_dmwm.modules.logic import LINN
 
 __all__ = ["LogicConsistency"]
@@ -261,6 +262,13 @@ class LogicConsistency(Transform):
             and (belief is last or (belief.shape == last.shape and torch.equal(belief, last)))
         ):
             return True
+        if low == high == self._count and self._batch is not None and batch != self._batch:
+            raise RuntimeError(
+                f"LogicConsistency: step {high} comes with batch {tuple(batch)}, a part of the "
+                f"rollout's {tuple(self._batch)}: partial steps (a rollout stepping only its "
+                "unfinished elements, as break_when_all_done=True does) are not supported; roll "
+                "out with break_when_any_done=True."
+            )
         if low != high:
             raise RuntimeError(
                 f"LogicConsistency: {STEP_KEY} ranges over {low}..{high} in this batch; partial "
@@ -302,7 +310,11 @@ class LogicConsistency(Transform):
             return x.reshape(-1, x.shape[-1])
 
         state = self._get(tensordict, "state")
-        action = flat(self._get(tensordict, "action"))
+        action = self._get(tensordict, "action")
+        env = getattr(self, "container", None)
+        if env is not None and isinstance(env.base_env, DMWMImaginationEnv):
+            action = env.base_env.clip_action(action)  # E_a reads the action that acted
+        action = flat(action)
         next_state = self._get(next_tensordict, "state")
         if not self._resume(tensordict.get(STEP_KEY, None), belief, batch):
             self._clear()

@@ -117,7 +117,9 @@ def _check_action_bounds(actor: nn.Module, action_spec: TensorSpec) -> None:
         return
     planned = acting.space
     for name in ("low", "high"):
-        wanted, bound = getattr(action_spec.space, name).cpu(), getattr(planned, name).cpu()
+        bound = getattr(planned, name).cpu()
+        # in the acting dtype: float64 env bounds are float32 ones in the model
+        wanted = getattr(action_spec.space, name).cpu().to(bound.dtype)
         if bound.shape[-1:] != wanted.shape[-1:] or not torch.equal(
             torch.broadcast_to(bound, wanted.shape), wanted
         ):

@@ -147,7 +147,7 @@ class GradMPCPlanner(MPCPlannerBase):
                 f"step_sizes={tuple(step_sizes)}, init_std={init_std}, gamma={gamma}."
             )
         super().__init__(env, action_key=action_key)
-        self.in_keys = ["state", "belief"] + (["is_init"] if warm_start else [])
+        self.in_keys = ["state", "belief", "is_init"]  # is_init: z = 0 and a fresh plan
         self.planning_horizon = planning_horizon
         self.num_candidates = num_candidates
         self.optim_steps = optim_steps
@@ -285,7 +285,8 @@ class GradMPCPlanner(MPCPlannerBase):
         batch = tensordict.batch_size
         spec = self.env.action_spec_unbatched  # [A] bounds, whatever the env's batch size
         low, high = spec.space.low, spec.space.high
-        finite = low.isfinite() & high.isfinite()
+        # an Unbounded spec holds finfo's extremes, whose width overflows: no bound there
+        finite = (high - low).isfinite()
         centre = torch.where(finite, (low + high) / 2, 0.0)
         half_width = torch.where(finite, (high - low) / 2, 1.0)
         shape = (*batch, self.num_candidates, self.planning_horizon, *spec.shape[-1:])
