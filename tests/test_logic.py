@@ -366,6 +366,56 @@ def test_autocast_bfloat16(cross):
     assert torch.isfinite(features.grad).all() and features.grad.abs().sum() > 0
 
 
+def _exact_boolean_ops(linn, monkeypatch, *, swap_and_or=False):
+    """NOT / AND / OR of Boolean logic on {T, F = -T} (AND and OR exchanged if asked)."""
+    t = linn.true_vector.detach()
+
+    def true(x):
+        return (x @ t > 0)[..., None]
+
+    def both(x, y):
+        return torch.where(true(x) & true(y), t, -t)
+
+    def either(x, y):
+        return torch.where(true(x) | true(y), t, -t)
+
+    monkeypatch.setattr(linn, "logic_not", lambda x: -x)
+    monkeypatch.setattr(linn, "logic_and", either if swap_and_or else both)
+    monkeypatch.setattr(linn, "logic_or", both if swap_and_or else either)
+    return torch.stack([t, -t])  # W = {T, F}
+
+
+def test_each_regulariser_checks_its_own_law(monkeypatch):
+    # Sim is sigmoid(kappa cos): on W = {T, F} a law that holds scores the floor a = sigmoid(-1),
+    # one that fails on both vectors b = sigmoid(1), on one of them (a + b) / 2 = 0.5
+    linn = make_linn(logic_dim=8)
+    a, b = torch.sigmoid(torch.tensor(-1.0)).item(), torch.sigmoid(torch.tensor(1.0)).item()
+    w = _exact_boolean_ops(linn, monkeypatch)
+    with torch.no_grad():
+        exact = linn.regularisers(w)
+    assert sorted(exact, key=lambda k: int(k[1:])) == [f"r{i}" for i in range(1, 15)]
+    for k, value in exact.items():
+        assert value.item() == pytest.approx(a, abs=1e-5), k
+    # with AND and OR exchanged, derived by hand from each law of DESIGN §3 (r3 AND(w, T) = w:
+    # OR(w, T) = T, wrong for w = F; r6 AND(w, NOT w) = F: OR gives T for both; ...)
+    _exact_boolean_ops(linn, monkeypatch, swap_and_or=True)
+    half = (a + b) / 2
+    expected = {"r1": a, "r2": a, "r3": half, "r4": half, "r5": a, "r6": b, "r7": half}
+    expected |= {"r8": half, "r9": a, "r10": b, "r11": half, "r12": half, "r13": b, "r14": a}
+    with torch.no_grad():
+        swapped = linn.regularisers(w)
+    for k, value in expected.items():
+        assert swapped[k].item() == pytest.approx(value, abs=1e-5), k
+    # r1 holds NOT T != T as well as NOT w != w: a NOT that fails on T alone (W = {F}) raises it
+    monkeypatch.setattr(
+        linn,
+        "logic_not",
+        lambda x: torch.where((x @ linn.true_vector.detach() > 0)[..., None], x, -x),
+    )
+    with torch.no_grad():
+        assert linn.regularisers(w[1:])["r1"].item() == pytest.approx((a + b) / 2, abs=1e-5)
+
+
 # --------------------------------------------------------------------------- training
 def test_regularisers_decrease_under_sgd():
     # Train the operators alone on random logic vectors W (64 fresh N(0, I) vectors per step; SGD
