@@ -138,6 +138,11 @@ class TestMetrics:
         # ... at the chain depth asked for
         shallow = consistency_per_episode(agent, episodes, (5,), starts_per_episode=4, depth=0)
         assert not torch.allclose(shallow[5], alone[5])
+        # deterministic scores leave torch's global random stream (a training run's) alone
+        rng = torch.get_rng_state()
+        consistency_by_horizon(agent, episodes, (2, 5), starts_per_episode=4)
+        filter_posterior(agent.world_model, episodes)
+        assert torch.equal(torch.get_rng_state(), rng)
         # reproducible and restores the training flags
         agent.train()
         again = consistency_by_horizon(agent, episodes, (2, 5, 40), starts_per_episode=4)
@@ -482,6 +487,30 @@ class TestRuns:
         np.testing.assert_array_equal(cached["heatmap"], result["heatmap"])
         evaluate_run(run, **kwargs, force=True)
         assert (run / EVALUATION_FILE).stat().st_mtime_ns != mtime
+        # a damaged heatmap is a cache miss, recomputed without force=True
+        (run / HEATMAP_FILE).write_bytes((run / HEATMAP_FILE).read_bytes()[:100])
+        with pytest.warns(UserWarning, match="is unreadable"):
+            again = evaluate_run(run, **kwargs)
+        np.testing.assert_array_equal(again["heatmap"], result["heatmap"])
+        np.testing.assert_array_equal(np.load(run / HEATMAP_FILE), result["heatmap"])
+        assert sorted(p.name for p in run.glob(".*.tmp")) == []
+
+    def test_evaluate_run_refuses_a_damaged_checkpoint_and_keeps_the_gpu_seeds(
+        self, tmp_path, monkeypatch
+    ):
+        run = make_run(tmp_path, "dmwm_ac", 0)
+        seeded = []
+        monkeypatch.setattr(torch.cuda, "manual_seed_all", lambda seed: seeded.append(seed))
+        evaluate_run(run, n_episodes=1, horizons=(2,), starts_per_episode=1)
+        assert seeded == []  # the CPU generator only, restored afterwards
+        last = run / "checkpoints" / "last.pt"
+        data = bytearray(last.read_bytes())
+        data[len(data) // 2] ^= 0xFF  # one flipped byte inside the weights
+        last.write_bytes(bytes(data))
+        with pytest.raises(ValueError, match=f"{last} is not a readable checkpoint .*CRC-32"):
+            evaluate_run(run, n_episodes=1, horizons=(2,), starts_per_episode=1, force=True)
+        with pytest.raises(ValueError, match="CRC-32"):
+            DMWMAgent.from_checkpoint(last)
 
     def test_play_checkpoint_acts_with_the_given_module(self, tmp_path):
         run = make_run(tmp_path, "dmwm_ac", 0)

@@ -569,6 +569,21 @@ class TestTraining:
         assert norms["logic"] > 1e-2  # the clip bites
         torch.testing.assert_close(torch.linalg.vector_norm(moved).item(), 1e-3, rtol=1e-3, atol=0)
 
+    def test_a_non_finite_gradient_moves_no_parameter(self):
+        loss, wm, linn, _ = make_loss()
+        optim = DMWMOptimizers(loss)
+        losses = loss(make_batch())
+        weight = wm.reward_net[-1].weight
+        # a finite loss (0) whose gradient is infinite: d sqrt(x) / dx at 0
+        losses["loss_model_reward"] = (
+            losses["loss_model_reward"] + (weight - weight.detach()).sqrt().sum()
+        )
+        before = [p.clone() for p in [*wm.parameters(), *linn.parameters()]]
+        with pytest.raises(FloatingPointError, match="non-finite gradient norm of model \\(inf\\)"):
+            optim.step(losses)
+        after = [*wm.parameters(), *linn.parameters()]
+        assert all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
+
     def test_optimizers_refuse_losses_they_cannot_step(self):
         loss, *_ = make_loss()
         optim = DMWMOptimizers(loss)

@@ -120,6 +120,13 @@ def test_bad_batches_are_named():
             replay_value_loss(value, replay_batch().exclude(("next", key)), gamma=0.9, lmbda=0.9)
     with pytest.raises(ValueError, match="L >= 2"):
         replay_value_loss(value, replay_batch(length=1), gamma=0.9, lmbda=0.9)
+    for key in ("done", "terminated"):
+        batch = replay_batch(terminated_at=3)
+        batch["next", key] = batch["next", key].to(torch.uint8)
+        with pytest.raises(
+            TypeError, match=f"\\('next', '{key}'\\) is torch.uint8, not torch.bool"
+        ):
+            replay_value_loss(value, batch, gamma=0.9, lmbda=0.9)
 
 
 def test_a_renamed_reward_is_read_from_its_key():

@@ -41,6 +41,29 @@ def test_a_second_interruption_adds_to_the_side_file(tmp_path):
     )
 
 
+def test_a_retry_after_a_failed_trim_sets_the_rows_aside_once(tmp_path, monkeypatch):
+    import torchrl_dmwm.run_logs as run_logs
+
+    log = tmp_path / "scalars" / "kl.csv"
+    write(log, [(10, 1.0), (20, 2.0), (30, 3.0)])
+    write_atomic = run_logs.write_text_atomic
+
+    def full_disk(path, text):
+        if path == log:
+            raise OSError("No space left on device")
+        write_atomic(path, text)
+
+    monkeypatch.setattr(run_logs, "write_text_atomic", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        set_aside_rows_after(tmp_path, 10)
+    assert log.read_text() == "10,1.0\n20,2.0\n30,3.0\n"  # the log as it was
+    monkeypatch.setattr(run_logs, "write_text_atomic", write_atomic)
+    set_aside_rows_after(tmp_path, 10)
+    assert log.read_text() == "10,1.0\n"
+    aside = tmp_path / "after_checkpoint_10" / "scalars" / "kl.csv"
+    assert aside.read_text() == "20,2.0\n30,3.0\n"
+
+
 def test_a_row_that_is_not_step_value_raises_and_leaves_the_file(tmp_path):
     log = tmp_path / "scalars" / "kl.csv"
     log.parent.mkdir()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
-import pickle
+import zipfile
 from pathlib import Path
 
 import torch
@@ -41,11 +41,18 @@ def read_checkpoint(path: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint file {path}.")
     try:
+        # torch.load does not check the CRC-32 that torch.save's zip records for each tensor:
+        # without this, flipped bytes (a damaged copy) would load as other weights
+        if zipfile.is_zipfile(path):
+            with zipfile.ZipFile(path) as archive:
+                damaged = archive.testzip()
+            if damaged is not None:
+                raise ValueError(f"its entry {damaged} fails its CRC-32 check")
         content = torch.load(path, map_location="cpu", weights_only=False)
-    except (pickle.UnpicklingError, EOFError, RuntimeError, OSError) as error:
+    except Exception as error:
         raise ValueError(
-            f"{path} is not a readable checkpoint (truncated, or not written by torch.save): "
-            f"{type(error).__name__}: {error}"
+            f"{path} is not a readable checkpoint (damaged, truncated, or not written by "
+            f"torch.save): {type(error).__name__}: {error}"
         ) from error
     if not isinstance(content, dict):
         raise ValueError(f"{path} holds a {type(content).__name__}, not a checkpoint dict.")

@@ -54,8 +54,11 @@ def set_aside_rows_after(log_dir: str | Path, step: int) -> Path | None:
             continue
         aside = aside_dir / "scalars" / path.relative_to(scalars)
         aside.parent.mkdir(parents=True, exist_ok=True)
-        with aside.open("a") as file:  # a second interrupted resume adds to the same file
-            file.writelines(later)
+        # a second interrupted resume adds to the same file; a retry after a failed trim (the
+        # rows already at its end) does not add them twice
+        before = aside.read_text() if aside.is_file() else ""
+        if not before.endswith("".join(later)):
+            write_text_atomic(aside, before + "".join(later))
         write_text_atomic(path, "".join(kept))  # the log is either the old or the trimmed file
         moved = True
     return aside_dir if moved else None

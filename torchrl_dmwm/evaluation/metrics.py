@@ -72,6 +72,15 @@ def _eval_mode(*modules: nn.Module):
             m.training = flag
 
 
+def _global_rng_kept(device: torch.device):
+    """Keep torch's global RNG (on ``device`` too) as it was.
+
+    TorchRL's ``RSSMPrior`` / ``RSSMPosterior`` draw their noise even where only the mean is
+    kept: a deterministic metric inside a training loop must not shift its random stream.
+    """
+    return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])
+
+
 def _mask(episodes: TensorDictBase) -> Tensor:
     mask = episodes.get(MASK_KEY, None)
     if mask is None:
@@ -168,9 +177,10 @@ def filter_posterior(
     is_init = episodes.get("is_init", None)
     if is_init is not None:
         td.set("is_init", is_init)
-    with _eval_mode(world_model):
-        if sample:
+    if sample:
+        with _eval_mode(world_model):
             return world_model(td)
+    with _eval_mode(world_model), _global_rng_kept(td.device or torch.device("cpu")):
         embedding, _ = world_model.encoder(td.get(obs_key))
         action = td.get("action")
         steps = td.shape[-1]
@@ -230,7 +240,10 @@ def imagine(
         raise ValueError(f"horizon must be >= 1, got {horizon}.")
     prior = world_model.prior
     features, actions = [_features(state, belief)], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC), _eval_mode(world_model, actor):
+    # the global RNG serves only a sampled rollout without a generator
+    sampling_globally = sample and generator is None
+    keep = contextlib.nullcontext() if sampling_globally else _global_rng_kept(state.device)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), _eval_mode(world_model, actor), keep:
         for _ in range(horizon):
             td = TensorDict({"state": state, "belief": belief}, batch_size=state.shape[:-1])
             action = actor(td).get("action")
@@ -628,8 +641,9 @@ def logic_heatmap(
     ``source="imagination"`` (the paper's caption: ``s_0 ∧ a_0 ∧ … ∧ s_{α-1} ∧ a_{α-1} →
     s_α``): :func:`imagine` rolls ``α = linn.depth`` steps from posterior starts (as in
     :func:`consistency_per_episode`) and :meth:`LINN.interpret` reads the rollouts.
-    ``source="posterior"``: the last ``α + 1`` posterior features of every episode (which need
-    ``α + 1`` steps).
+    ``source="posterior"``: the last ``α + 1`` posterior features of the episodes cut to the
+    shortest one's length (:func:`posterior_transitions`; it needs ``α + 1`` steps), i.e. the
+    same steps of every episode.
 
     Args:
         agent: an object with ``world_model``, ``linn`` and ``actor``.

@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from torchrl.envs.utils import ExplorationType
 
-from torchrl_dmwm.atomic_files import write_text_atomic
+from torchrl_dmwm.agent import read_checkpoint
+from torchrl_dmwm.atomic_files import atomic_open, write_text_atomic
 from torchrl_dmwm.evaluation.episodes import collect_episodes, episode_returns
 from torchrl_dmwm.evaluation.metrics import (
     DEFAULT_HORIZONS,
@@ -154,8 +155,14 @@ def load_evaluation(run_dir: str | Path) -> tuple[dict | None, np.ndarray | None
     if not path.is_file():
         return None, None
     evaluation = json.loads(path.read_text())
-    heatmap_path = run_dir / HEATMAP_FILE
-    heatmap = np.load(heatmap_path) if heatmap_path.is_file() else None
+    heatmap_path, heatmap = run_dir / HEATMAP_FILE, None
+    if evaluation.get("heatmap_file") is not None and heatmap_path.is_file():
+        try:
+            heatmap = np.load(heatmap_path)
+        except (ValueError, OSError, EOFError) as error:  # damaged: recomputed on evaluation
+            warnings.warn(
+                f"{heatmap_path} is unreadable ({error}); it counts as missing.", stacklevel=2
+            )
     return evaluation, heatmap
 
 
@@ -350,15 +357,17 @@ def evaluate_run(
         and cached.get("version") == EVALUATION_VERSION
         and cached.get("params") == params
         and cached.get("checkpoint") == stamp
+        and (cached.get("heatmap_file") is None or run["heatmap"] is not None)
     ):
         return {**cached, "heatmap": run["heatmap"]}
 
     start_time = time.perf_counter()
-    checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=False)
+    checkpoint = read_checkpoint(checkpoint_path)
     planner = checkpoint_planner(checkpoint)
     # every draw (a planner's candidates, the metrics) from the seed; the caller's RNG is kept
+    # (the agent plays on the CPU: torch.manual_seed would reseed every GPU generator as well)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+        torch.default_generator.manual_seed(seed)
         agent, episodes = play_checkpoint(checkpoint, n_episodes, seed, acting=planner)
         env_info = dict(checkpoint["env"])
 
@@ -406,12 +415,16 @@ def evaluate_run(
                 agent.linn, features, actions, window=window, seed=seed
             )
         heatmap = None
-        (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
         if agent.linn.depth >= 1:
             heatmap = logic_heatmap(agent, episodes, seed=seed).numpy()
-            np.save(run_dir / HEATMAP_FILE, heatmap)
             result["heatmap_file"] = HEATMAP_FILE
             result["heatmap_source"] = "imagination"
     result["wall_time_s"] = time.perf_counter() - start_time
+    # the heatmap, then the json that names it: an interrupted write keeps the old pair's json
+    if heatmap is not None:
+        with atomic_open(run_dir / HEATMAP_FILE, "wb") as file:
+            np.save(file, heatmap)
     write_text_atomic(run_dir / EVALUATION_FILE, json.dumps(result, indent=2))
+    if heatmap is None:
+        (run_dir / HEATMAP_FILE).unlink(missing_ok=True)
     return {**result, "heatmap": heatmap}

@@ -117,6 +117,7 @@ class DMWMOptimizers:
             TypeError: ``losses`` is not a TensorDict of tensors.
             ValueError: no loss term carries a gradient (detached losses), or a group's loss
                 does not reach its parameters (the losses of another :class:`DMWMLoss`).
+            FloatingPointError: a group's gradient norm is not finite (nothing is stepped).
         """
         if not isinstance(losses, TensorDictBase):
             raise TypeError(
@@ -140,15 +141,23 @@ class DMWMOptimizers:
                 "DMWMOptimizers.step: no loss term requires grad (detached losses, or computed "
                 "under torch.no_grad()): nothing to step."
             )
-        norms = {}
+        total_norms = {
+            group: torch.nn.utils.get_total_norm([g for g in group_grads if g is not None])
+            for group, group_grads in grads.items()
+        }
+        if bad := [f"{g} ({float(n)})" for g, n in total_norms.items() if not n.isfinite()]:
+            raise FloatingPointError(
+                f"DMWMOptimizers.step: non-finite gradient norm of {', '.join(bad)}; no "
+                f"parameter was moved (a finite loss whose gradient overflows, e.g. sqrt at 0)."
+            )
         for group, group_grads in grads.items():
             params = self.params[group]
             for param, grad in zip(params, group_grads, strict=True):
                 param.grad = grad
-            norms[group] = float(torch.nn.utils.clip_grad_norm_(params, self.grad_clip))
+            torch.nn.utils.clip_grads_with_norm_(params, self.grad_clip, total_norms[group])
             self.optimizers[group].step()
             self.optimizers[group].zero_grad(set_to_none=True)
-        return norms
+        return {group: float(norm) for group, norm in total_norms.items()}
 
     def state_dict(self) -> dict:
         """State of every optimiser, for checkpoints."""

@@ -77,6 +77,12 @@ def replay_value_loss(
     values = value(states).get(value_key)
     reward, done = nxt.get(reward_key), nxt.get(done_key)
     terminated = nxt.get(terminated_key, done)
+    for key, flag in ((done_key, done), (terminated_key, terminated)):
+        if flag.dtype != torch.bool:  # ~ on a uint8 flag is 255 / 254, not a mask
+            raise TypeError(
+                f"replay_value_loss: ('next', {key!r}) is {flag.dtype}, not torch.bool (store "
+                f"the env's done flags as TorchRL writes them)."
+            )
     with torch.no_grad():
         if bootstrap is not None:
             values_bootstrap = bootstrap(states.exclude(value_key)).get(value_key)
