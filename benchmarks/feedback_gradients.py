@@ -146,11 +146,16 @@ def main(argv: list[str] | None = None) -> None:
     for run in args.runs:
         config = OmegaConf.load(run / "config.yaml")
         length = args.length or config.batch_length
-        agent, batch = replay_slices(run, args.slices, length, args.seed)
+        retrain = args.retrain_linn is not None
+        # a retrained LINN learns on other episodes than the measured batch's
+        agent, batch = replay_slices(
+            run, args.slices, length, args.seed, "test" if retrain else "all"
+        )
         linn_name = "the run's LINN"
-        if args.retrain_linn is not None:
-            # other slices than the measured batch (another seed), as in linn_on_replay.py
-            _, features, actions = posterior_slices(run, args.retrain_slices, length, args.seed + 1)
+        if retrain:
+            _, features, actions = posterior_slices(
+                run, args.retrain_slices, length, args.seed + 1, episodes="train"
+            )
             setting = SETTINGS[args.retrain_linn]
             agent.linn = train_linn(
                 agent, features, actions, setting, args.retrain_steps, args.slices, args.seed

@@ -5,11 +5,13 @@ at σ(1) = 0.731 at every horizon: LINN had collapsed to ``IMPLY ≡ T``. This s
 System 2 from the rest of training: it loads a run's last checkpoint and replay buffer, filters
 replay slices through the frozen world model (posterior features, exactly what ``DMWMLoss``
 trains LINN on), then trains a fresh LINN per setting for the same number of steps and scores
-it on held-out slices with :func:`~torchrl_dmwm.evaluation.logic_discrimination` (AUC of the
-true last transition against a mismatched next state; 0.5 = collapsed) and the regulariser
-excess (mean ``r_i - σ(-κ)``, 0 = every law holds). Two AUCs: against another slice's state
-(``AUC batch``) and against an earlier state of the same slice (``AUC traj``, told apart only by
-the dynamics); ``linn.negatives_from="trajectory"`` trains on the second kind.
+it on slices of held-out episodes (every third; none of their transitions is trained on) with
+:func:`~torchrl_dmwm.evaluation.logic_discrimination` (AUC of the true last transition against
+a mismatched next state; 0.5 = collapsed) and the regulariser excess (mean ``r_i - σ(-κ)``,
+0 = every law holds). Two AUCs: against another slice's state (``AUC batch``) and against an
+earlier state of the same slice (``AUC traj``, told apart only by the dynamics);
+``linn.negatives_from="trajectory"`` trains on the second kind. Numbers measured before the
+forty-sixth session scored slices drawn from the training episodes (in-sample).
 
     python benchmarks/linn_on_replay.py /tmp/runs/swingup_dreamer_s0 --steps 1000
 """
@@ -70,11 +72,20 @@ SETTINGS = {
 }
 
 
-def replay_slices(run_dir: Path, count: int, length: int, seed: int):
+#: every HELD_OUT_EVERY-th episode (by trajectory id) is held out of LINN's training slices
+HELD_OUT_EVERY = 3
+EPISODES = ("all", "train", "test")
+
+
+def replay_slices(run_dir: Path, count: int, length: int, seed: int, episodes: str = "all"):
     """The run's trained agent and ``count`` replay slices of ``length`` steps, ``[count, length]``.
 
-    The replay files are read into a scratch copy: the run's own stay untouched.
+    ``episodes="test"`` draws the slices from every :data:`HELD_OUT_EVERY`-th episode only (by
+    trajectory id), ``"train"`` from the others: the two never share a transition. The replay
+    files are read into a scratch copy: the run's own stay untouched.
     """
+    if episodes not in EPISODES:
+        raise ValueError(f"episodes must be one of {EPISODES}, got {episodes!r}.")
     checkpoint = torch.load(
         run_dir / "checkpoints" / "last.pt", map_location="cpu", weights_only=False
     )
@@ -88,14 +99,25 @@ def replay_slices(run_dir: Path, count: int, length: int, seed: int):
         )
         buffer.loads(run_dir / "replay")
         torch.manual_seed(seed)
-        batch = buffer.sample(count * length).reshape(count, length).clone()
+        picked, found = [], 0
+        for _ in range(100):  # slices of the other episodes are drawn and dropped
+            batch = buffer.sample(count * length).reshape(count, length)
+            held_out = batch["collector", "traj_ids"][:, 0] % HELD_OUT_EVERY == 0
+            keep = {"all": slice(None), "test": held_out, "train": ~held_out}[episodes]
+            picked.append(batch[keep].clone())
+            found += picked[-1].shape[0]
+            if found >= count:
+                break
+        else:
+            raise ValueError(f"{run_dir}: too few {episodes} episodes for {count} slices.")
+    batch = torch.cat(picked)[:count]
     batch.set("is_init", torch.zeros(count, length, 1, dtype=torch.bool))
     return agent, batch
 
 
-def posterior_slices(run_dir: Path, count: int, length: int, seed: int):
+def posterior_slices(run_dir: Path, count: int, length: int, seed: int, episodes: str = "all"):
     """``count`` replay slices of ``length`` steps as posterior features and actions."""
-    agent, batch = replay_slices(run_dir, count, length, seed)
+    agent, batch = replay_slices(run_dir, count, length, seed, episodes)
     features = filter_posterior(agent.world_model, batch).get(("next", "features"))
     return agent, features, batch.get("action")[:, 1:]
 
@@ -142,11 +164,16 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    count = args.train_slices + args.test_slices
-    agent, features, actions = posterior_slices(args.run, count, args.length, args.seed)
-    train = features[: args.train_slices], actions[: args.train_slices]
-    test = features[args.train_slices :], actions[args.train_slices :]
-    print(f"run {args.run}: {count} slices of {args.length}, depth {agent.linn.depth}")
+    agent, *train = posterior_slices(
+        args.run, args.train_slices, args.length, args.seed, episodes="train"
+    )
+    _, *test = posterior_slices(
+        args.run, args.test_slices, args.length, args.seed + 1, episodes="test"
+    )
+    print(
+        f"run {args.run}: {args.train_slices} training slices, {args.test_slices} held-out ones "
+        f"(every {HELD_OUT_EVERY}rd episode) of {args.length}, depth {agent.linn.depth}"
+    )
     header = (
         f"{'setting':<24} {'AUC batch':>9} {'AUC traj':>8} {'C true':>7} {'C wrong':>8} "
         f"{'sat.':>5} {'reg ex.':>8} {'s':>6}"

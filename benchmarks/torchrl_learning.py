@@ -5,8 +5,14 @@ episodes with random actions, then C gradient steps and one collected episode pe
 built only from TorchRL's parts (``benchmarks/torchrl_reference.py``: RSSM modules,
 ``DreamerModelLoss``, ``DreamerActorLoss``, ``DreamerValueLoss``, its sota acting policy with
 additive Gaussian noise, ``Collector``, ``SliceSampler`` replay) on state cartpole-swingup.
-Prints every episode's training return and the mean action, and a deterministic evaluation
-every ``--eval-every`` episodes.
+Prints every episode's training return and the mean action, and an evaluation without
+exploration noise every ``--eval-every`` episodes (it still acts from a posterior sample:
+TorchRL's ``RSSMPosterior`` always samples).
+
+TorchRL 0.15's ``DreamerModelLoss`` sums the reconstruction error over the last three dims,
+which for a ``[B, T, obs]`` vector observation are batch, time and observation: its
+``lambda_reco`` is set to ``1 / (B T)`` here, so that the term is a per-step sum over the
+observation as in ``DMWMLoss`` (runs before that fix weighed it B·T = 800 times more).
 
     python benchmarks/torchrl_learning.py --episodes 20
 """
@@ -48,6 +54,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     reference = make_dreamer_v1(pixels=False, horizon=args.horizon)
+    reference.model_loss.lambda_reco = 1.0 / (args.batch_size * args.batch_length)
     env = torchrl_env(reference, state=True, seed=args.seed)
     eval_env = torchrl_env(reference, state=True, seed=args.seed + 1000)
     policy = reference.acting_policy(0.3)
