@@ -200,6 +200,7 @@ def script_loop(args: argparse.Namespace, algo: str, run_dir: Path) -> dict[str,
         "logger=csv",
         "progress=false",
         f"bf16={str(args.bf16).lower()}",
+        "device=cpu",  # TorchRL's loop here is built on the CPU (device=auto would take a GPU)
     ]
     if algo == "dmwm_ac":  # the paper's DMWM-AC: both feedback terms (the cpu preset has 0.1 / 0)
         overrides += ["feedback.posterior=1", "feedback.imagination=1"]

@@ -94,8 +94,8 @@ def _mean_std(values: list[float]) -> str:
 def table(root: Path, tasks: list[str], algos: list[str], seeds: list[int], at: int) -> str:
     """Markdown table of the finished runs under ``root``."""
     lines = [
-        f"| task | algo | seeds | final return | per seed | return at {at // 1000}k | "
-        "consistency H10 | wall time (min) |",
+        f"| task | algo | seeds | final return | per seed (at env steps) | "
+        f"return at {at // 1000}k | consistency H10 | wall time (min) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for task in tasks:
@@ -108,14 +108,19 @@ def table(root: Path, tasks: list[str], algos: list[str], seeds: list[int], at: 
             if not summaries:
                 continue
             finals = [s["final_return"] for s in summaries]
-            at_steps = [r for s in summaries if (r := return_at(s["eval_history"], at)) is not None]
+            # a run that stopped short of `at` has no return there (its last eval is earlier)
+            reached = [s for s in summaries if s["env_steps"] >= at]
+            at_steps = [r for s in reached if (r := return_at(s["eval_history"], at)) is not None]
             consistency = [s["consistency_by_horizon"].get("10") for s in summaries]
             consistency = [c for c in consistency if c is not None]
             walls = [s["wall_time_s"] / 60 for s in summaries]
             consistency = f"{statistics.mean(consistency):.3f}" if consistency else "-"
+            per_seed = ", ".join(
+                f"{s['final_return']:.1f} at {s['env_steps'] // 1000}k" for s in summaries
+            )
             lines.append(
                 f"| {task} | {algo} | {len(summaries)} | {_mean_std(finals)} | "
-                f"{', '.join(f'{v:.1f}' for v in finals)} | {_mean_std(at_steps)} | "
+                f"{per_seed} | {_mean_std(at_steps)} | "
                 f"{consistency} | {statistics.mean(walls):.0f} |"
             )
     return "\n".join(lines)

@@ -72,3 +72,16 @@ def test_table_only_without_a_finished_run_says_so(tmp_path, monkeypatch):
     monkeypatch.setattr(learning.sys, "argv", argv)
     with pytest.raises(SystemExit, match="no finished run of this grid .* under .*missing"):
         learning.main()
+
+
+def test_the_table_gives_each_seeds_budget_and_no_return_where_a_run_stopped_short(tmp_path):
+    for seed, (steps, final) in enumerate([(100_000, 700.0), (50_000, 500.0)]):
+        run = tmp_path / f"cartpole-swingup_dmwm_ac_s{seed}"
+        run.mkdir()
+        history = [{"env_steps": s, "return_mean": final - 100_000 + s} for s in (50_000, steps)]
+        summary = {"env_steps": steps, "final_return": final, "eval_history": history}
+        summary |= {"consistency_by_horizon": {"10": 0.7}, "wall_time_s": 600.0}
+        (run / "summary.json").write_text(json.dumps(summary))
+    table = learning.table(tmp_path, ["cartpole-swingup"], ["dmwm_ac"], [0, 1], 100_000)
+    row = table.splitlines()[-1].split(" | ")
+    assert row[3:6] == ["600.0 ± 100.0", "700.0 at 100k, 500.0 at 50k", "700.0"]
