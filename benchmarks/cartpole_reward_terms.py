@@ -115,8 +115,7 @@ def analyse(
     """
     checkpoint = _checkpoint(run_dir, which)
     seed = int(checkpoint["config"]["seed"]) + HELD_OUT_SEED_OFFSET
-    if exploration_noise is not None:  # the exploration policy's samples
-        torch.manual_seed(seed)
+    torch.manual_seed(seed)  # the exploration policy's samples, a planner's candidates
     _, played = play_checkpoint(
         checkpoint,
         episodes,
