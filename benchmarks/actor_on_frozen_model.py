@@ -36,6 +36,7 @@ from dreamer_dmwm import (  # noqa: E402
     build_actor_critic,
     build_actor_critic_optimizers,
     build_replay_buffer,
+    slow_value_of,
 )
 from omegaconf import OmegaConf  # noqa: E402
 
@@ -106,6 +107,9 @@ def train_on_frozen_model(
     agent = DMWMAgent.from_checkpoint(checkpoint["agent"])
     env = checkpoint_env(checkpoint, int(cfg.seed))
     losses = build_actor_critic(cfg, agent, env)
+    slow = slow_value_of(losses)  # the run's slow value, not a copy of the current value
+    if slow is not None and checkpoint.get("slow_value") is not None:
+        slow.load_state_dict(checkpoint["slow_value"])
     optimizers = actor_critic_optimizers(checkpoint, cfg, agent, fresh_optimizers)
     for module in (agent.world_model, agent.linn):
         module.requires_grad_(False)
