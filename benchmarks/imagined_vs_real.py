@@ -1,9 +1,10 @@
 """Actor lock-in diagnosis: does a run's imagination rank policies the way the real env does?
 
 For a training run's checkpoint, it scores a few fixed policies twice: in the real env (return
-of one episode each) and in the run's imagination, the way ``DreamerActorLoss`` sees them: ``H``
-prior-mean steps from the posterior states of real random-action episodes, the discounted sum of
-predicted rewards and the bootstrap ``γ^H v(s_H)`` of the learned value. Policies: the actor
+of one episode each) and in the run's imagination, close to how ``DreamerActorLoss`` sees them:
+``H`` prior-mean steps (the loss samples the prior) from the posterior states of real
+random-action episodes, the discounted sum of predicted rewards and the bootstrap
+``γ^H v(s_H)`` of the learned value (the loss takes TD(λ) returns). Policies: the actor
 (deterministic), uniform random, and constant actions from -1 to 1 (every action dimension set
 to the same value).
 

@@ -55,7 +55,11 @@ def planner_builder(args: argparse.Namespace, gamma: float, optimizer: str):
 def play(
     checkpoint: dict, episodes: int, seed: int, torch_seed: int, acting=None
 ) -> tuple[list[float], float]:
-    """Returns of ``episodes`` episodes and the wall milliseconds per agent step."""
+    """Returns of ``episodes`` episodes and the wall milliseconds per agent step.
+
+    The time includes building the agent and the env (about 0.3 s on the first call, 0.1 s
+    after): over a few 1000-step episodes well under 1 ms of a step.
+    """
     torch.manual_seed(torch_seed)  # the planner's candidate draws
     start = time.perf_counter()
     _, played = play_checkpoint(checkpoint, episodes, seed, acting=acting)
