@@ -58,7 +58,7 @@ def play(
     """Returns of ``episodes`` episodes and the wall milliseconds per agent step.
 
     The time includes building the agent and the env (about 0.3 s on the first call, 0.1 s
-    after): over a few 1000-step episodes well under 1 ms of a step.
+    after: over 250 agent steps 1.2 and 0.4 ms of each step's time).
     """
     torch.manual_seed(torch_seed)  # the planner's candidate draws
     start = time.perf_counter()
