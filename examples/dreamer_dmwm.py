@@ -91,6 +91,8 @@ register_configs()
 
 ALGOS = ("dmwm_ac", "dreamer", "dmwm_gd")
 COLLECTORS = ("sync", "multi_async")
+#: logger name -> the package it needs (the pip extra of the same name), None for none
+LOGGERS = {"csv": None, "wandb": "wandb", "tensorboard": "tensorboard", "none": None}
 TRAJ_KEY = ("collector", "traj_ids")
 REPLAY_KEYS = ["action", "is_init", TRAJ_KEY]
 NEXT_KEYS = ["reward", "done", "terminated", "truncated"]
@@ -425,8 +427,9 @@ def optimizer_step(loss, optimizer, module, grad_clip: float, name: str) -> floa
     """Backward, clip ``module``'s gradient norm, step; returns the norm before clipping.
 
     Raises:
-        FloatingPointError: a non-finite ``name`` loss, before ``name``'s parameters change; the
-            run stops there, and its last checkpoint is the last good state.
+        FloatingPointError: a non-finite ``name`` loss or gradient norm, before ``name``'s
+            parameters change; the run stops there, and its last checkpoint is the last good
+            state.
     """
     if not torch.isfinite(loss):
         raise FloatingPointError(
@@ -435,9 +438,16 @@ def optimizer_step(loss, optimizer, module, grad_clip: float, name: str) -> floa
         )
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
-    norm = torch.nn.utils.clip_grad_norm_(module.parameters(), grad_clip).item()
+    params = [p for p in module.parameters() if p.grad is not None]
+    norm = torch.nn.utils.get_total_norm([p.grad for p in params])
+    if not norm.isfinite():
+        raise FloatingPointError(
+            f"non-finite {name} gradient norm ({norm.item()}); the run stops before the {name} "
+            f"step (its last checkpoint holds the last good state)."
+        )
+    torch.nn.utils.clip_grads_with_norm_(params, grad_clip, norm)
     optimizer.step()
-    return norm
+    return norm.item()
 
 
 def evaluate(cfg, agent, policy, eval_env, frames_per_episode) -> tuple[dict, list]:
@@ -694,9 +704,15 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
         return saved, run_dir, state
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     if found := [name for name in RUN_ENTRIES if (run_dir / name).exists()]:
+        hint = (
+            f"continue it with resume={run_dir}"
+            if (run_dir / CHECKPOINT_FILE).is_file()
+            else "it has no checkpoint to resume from (it stopped before its first one): "
+            "delete it to reuse the dir"
+        )
         raise FileExistsError(
             f"{run_dir} already holds a run ({', '.join(found)}): pick a new hydra.run.dir, or "
-            f"continue it with resume={run_dir} if it has a checkpoint."
+            f"{hint}."
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     return cfg, run_dir, None
@@ -777,6 +793,13 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
     if cfg.collector not in COLLECTORS:
         raise ValueError(
             f"collector must be one of {', '.join(COLLECTORS)}, got {cfg.collector!r}."
+        )
+    if cfg.logger not in LOGGERS:
+        raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {cfg.logger!r}.")
+    if (package := LOGGERS[cfg.logger]) and importlib.util.find_spec(package) is None:
+        raise ModuleNotFoundError(
+            f"logger={cfg.logger} needs the {package} package: pip install "
+            f"'torchrl_dmwm[{package}]' (or pick logger=csv)."
         )
     if not (cfg.grad_clip > 0 and math.isfinite(cfg.grad_clip)):
         raise ValueError(

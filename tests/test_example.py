@@ -346,6 +346,7 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path, scrip
     written = {p: p.read_bytes() for p in [*kept, *hydra_record.iterdir()]}
     stderr = run_failing(["algo=dmwm_ac", f"hydra.run.dir={run_dir}", *TINY], tmp_path)
     assert f"{run_dir} already holds a run" in stderr
+    assert f"continue it with resume={run_dir}" in stderr
     assert sorted(hydra_record.iterdir()) == sorted(p for p in written if p.parent == hydra_record)
     # the resume override may only extend the budgets
     stderr = run_failing([f"resume={run_dir}", "max_updates=3", "batch_size=4"], tmp_path)
@@ -370,6 +371,7 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path, scrip
     (cleared / "summary.json").write_bytes(written[run_dir / "summary.json"])
     stderr = run_failing(["algo=dreamer", f"hydra.run.dir={cleared}", *TINY], tmp_path)
     assert f"{cleared} already holds a run (summary.json)" in stderr
+    assert "it has no checkpoint to resume from (it stopped before its first one)" in stderr
     assert sorted(p.name for p in cleared.iterdir()) == ["dreamer_dmwm.log", "summary.json"]
 
 
@@ -378,6 +380,7 @@ def test_bad_budgets_and_horizons_are_refused_before_the_run_dir_is_claimed(tmp_
         "consistency_horizons=[]": "consistency_horizons=[]: horizons must be positive ints",
         "max_updates=0": "max_updates=0: the budgets must be >= 1",
         "total_env_steps=-5": "total_env_steps=-5, max_updates=2: the budgets must be >= 1",
+        "logger=wanbd": "logger must be one of csv, wandb, tensorboard, none, got 'wanbd'",
     }
     for bad, message in refusals.items():
         run_dir = tmp_path / bad.split("=")[0]
@@ -755,3 +758,18 @@ def test_resumes_of_one_checkpoint_set_each_later_best_aside(tmp_path, script):
         "best_after_checkpoint_100_2.pt",
     ]
     assert steps == [200, 300]
+
+
+def test_a_non_finite_actor_or_value_gradient_stops_before_the_step(script):
+    module = torch.nn.Linear(3, 1)
+    optimizer = torch.optim.Adam(module.parameters(), lr=0.1)
+    before = [p.clone() for p in module.parameters()]
+    weight = module.weight
+    loss = (weight - weight.detach()).sqrt().sum()  # 0, with an infinite gradient
+    with pytest.raises(FloatingPointError, match="non-finite actor gradient norm \\(inf\\)"):
+        script.optimizer_step(loss, optimizer, module, 100.0, "actor")
+    assert all(torch.equal(a, b) for a, b in zip(before, module.parameters(), strict=True))
+    # a finite one is clipped to grad_clip and stepped
+    loss = 1e3 * module(torch.ones(1, 3)).sum()
+    assert script.optimizer_step(loss, optimizer, module, 1.0, "actor") > 1.0
+    assert not torch.equal(before[0], module.weight)
