@@ -512,6 +512,20 @@ class TestRuns:
         with pytest.raises(ValueError, match="CRC-32"):
             DMWMAgent.from_checkpoint(last)
 
+    def test_one_step_episodes_are_evaluated_without_posterior_transitions(self, tmp_path):
+        run = make_run(tmp_path, "dmwm_ac", 0)
+        last = run / "checkpoints" / "last.pt"
+        state = torch.load(last, weights_only=False)
+        state["env"]["max_episode_steps"] = 1
+        torch.save(state, last)
+        result = evaluate_run(run, n_episodes=2, horizons=(2,), starts_per_episode=1)
+        assert result["episode_length"] == {"min": 1, "max": 1}
+        assert result["regularisers"] is None and result["global_chain"] is None
+        assert "logic_discrimination" not in result
+        assert math.isfinite(result["consistency_by_horizon"]["2"]["mean"])
+        out = tmp_path / "report"
+        assert main([str(run), "--out", str(out), "--episodes", "2"]) == 0
+
     def test_play_checkpoint_acts_with_the_given_module(self, tmp_path):
         run = make_run(tmp_path, "dmwm_ac", 0)
         checkpoint = torch.load(run / "checkpoints" / "last.pt", weights_only=False)

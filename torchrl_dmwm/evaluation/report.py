@@ -481,7 +481,8 @@ def build_report(
     md += ["", "## LINN logic laws on held-out posteriors", ""]
     rows = []
     for _key, members in groups.items():
-        evals = [r["evaluation"] for r in members if r["evaluation"]]
+        # runs whose shortest episode had one step have no posterior transitions to score
+        evals = [r["evaluation"] for r in members if (r["evaluation"] or {}).get("regularisers")]
         if not evals:
             continue
         fields = members[0]["fields"]

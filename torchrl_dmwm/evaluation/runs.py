@@ -406,14 +406,17 @@ def evaluate_run(
             }
         else:
             result["open_loop"] = None
-        features, actions = posterior_transitions(agent.world_model, episodes)
-        result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
-        result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
-        window = min(agent.linn.depth + 2, features.shape[1])
-        if features.shape[0] * (features.shape[1] - window + 1) >= 2:
-            result["logic_discrimination"] = logic_discrimination(
-                agent.linn, features, actions, window=window, seed=seed
-            )
+        # LINN's laws and discrimination on posterior transitions, which need 2-step episodes
+        result["regularisers"] = result["global_chain"] = None
+        if int(lengths.min()) >= 2:
+            features, actions = posterior_transitions(agent.world_model, episodes)
+            result["regularisers"] = regulariser_satisfaction(agent.linn, features, actions)
+            result["global_chain"] = global_chain_diagnostic(agent.linn, features, actions)
+            window = min(agent.linn.depth + 2, features.shape[1])
+            if features.shape[0] * (features.shape[1] - window + 1) >= 2:
+                result["logic_discrimination"] = logic_discrimination(
+                    agent.linn, features, actions, window=window, seed=seed
+                )
         heatmap = None
         if agent.linn.depth >= 1:
             heatmap = logic_heatmap(agent, episodes, seed=seed).numpy()
