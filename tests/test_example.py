@@ -500,7 +500,8 @@ def test_episode_length_of_a_gym_task_counts_agent_steps(script):
     assert script.episode_length(env, 3) == 67
 
 
-def test_linn_entries_reach_the_agent(script):
+def pendulum_and_configs(*overrides: list[str]):
+    """Gym Pendulum and the script's config composed with each list of ``overrides``."""
     pytest.importorskip("gymnasium")
     from dmwm_config import register_configs
     from hydra import compose, initialize_config_dir
@@ -508,10 +509,14 @@ def test_linn_entries_reach_the_agent(script):
     from torchrl_dmwm import make_env
 
     register_configs()
-    env = make_env("gym:Pendulum-v1")
-    overrides = ["linn.kappa=5", "linn.input_swap=false", "linn.negatives_from=trajectory"]
     with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
-        default, changed = compose("config"), compose("config", overrides=overrides)
+        configs = [compose("config", overrides=o) for o in overrides]
+    return make_env("gym:Pendulum-v1"), configs
+
+
+def test_linn_entries_reach_the_agent(script):
+    overrides = ["linn.kappa=5", "linn.input_swap=false", "linn.negatives_from=trajectory"]
+    env, (default, changed) = pendulum_and_configs([], overrides)
     linn = script.build_agent(changed, env).linn
     assert (linn.kappa, linn.negatives_from) == (5.0, "trajectory")
     assert linn.and_op.deterministic and linn.or_op.deterministic
@@ -520,19 +525,10 @@ def test_linn_entries_reach_the_agent(script):
 
 
 def test_dmwm_gd_acts_with_the_configured_planner_and_dmwm_ac_with_the_actor(script):
-    pytest.importorskip("gymnasium")
-    from dmwm_config import register_configs
-    from hydra import compose, initialize_config_dir
-
-    from torchrl_dmwm import make_env
     from torchrl_dmwm.planners import GradMPCPlanner
 
-    register_configs()
-    env = make_env("gym:Pendulum-v1")
     planner_entries = ["planner.horizon=3", "planner.candidates=8", "planner.iterations=2"]
-    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
-        gd = compose("config", overrides=["algo=dmwm_gd", *planner_entries])
-        ac = compose("config", overrides=planner_entries)
+    env, (gd, ac) = pendulum_and_configs(["algo=dmwm_gd", *planner_entries], planner_entries)
     agent = script.build_agent(gd, env)
     planner = script.build_acting(gd, agent, env)
     assert isinstance(planner, GradMPCPlanner)
@@ -543,20 +539,10 @@ def test_dmwm_gd_acts_with_the_configured_planner_and_dmwm_ac_with_the_actor(scr
 
 
 def test_world_model_weights_and_the_feedback_reach_the_loss(script):
-    pytest.importorskip("gymnasium")
-    from dmwm_config import register_configs
-    from hydra import compose, initialize_config_dir
-
-    from torchrl_dmwm import make_env
-
-    register_configs()
-    env = make_env("gym:Pendulum-v1")
     weights = {"free_nats": 0.5, "dyn_weight": 0.5, "rep_weight": 0.1, "reco_weight": 4.0}
     weights["reward_weight"] = 2.0
     overrides = [f"world_model.{k}={v}" for k, v in weights.items()] + ["feedback.posterior=0.7"]
-    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
-        changed = compose("config", overrides=overrides)
-        dreamer = compose("config", overrides=[*overrides, "algo=dreamer"])
+    env, (changed, dreamer) = pendulum_and_configs(overrides, [*overrides, "algo=dreamer"])
     loss = script.build_model_loss(changed, script.build_agent(changed, env))
     assert {k: getattr(loss, k) for k in weights} == weights
     assert loss.feedback_posterior_weight == 0.7
@@ -610,18 +596,10 @@ def test_a_resumed_run_logs_on_into_the_same_wandb_run_or_tensorboard_dir(tmp_pa
 @pytest.mark.parametrize("lmbda", [0.5, 0.95, 1.0])
 def test_the_actor_loss_bootstraps_td_lambda_returns_along_the_horizon(script, lmbda):
     # TorchRL 0.15's DreamerActorLoss, left to its own time dim, returns r_t + γ v(s_t+1)
-    pytest.importorskip("gymnasium")
-    from dmwm_config import register_configs
-    from hydra import compose, initialize_config_dir
-
-    from torchrl_dmwm import make_env
-
-    register_configs()
-    env = make_env("gym:Pendulum-v1")
     gamma, horizon = 0.9, 4
-    overrides = [f"actor_critic.lmbda={lmbda}", f"actor_critic.gamma={gamma}"]
-    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
-        cfg = compose("config", overrides=overrides)
+    env, (cfg,) = pendulum_and_configs(
+        [f"actor_critic.lmbda={lmbda}", f"actor_critic.gamma={gamma}"]
+    )
     actor_loss, _ = script.build_actor_critic(cfg, script.build_agent(cfg, env), env)
     reward = torch.rand(3, horizon, 1)
     next_value = 10 * torch.rand(3, horizon, 1)  # v(s_t+1) for t = 0 .. H-1
@@ -635,16 +613,7 @@ def test_the_actor_loss_bootstraps_td_lambda_returns_along_the_horizon(script, l
 
 def pendulum_agent_and_losses(script, overrides):
     """A default-config agent on gym Pendulum and the script's actor-critic losses."""
-    pytest.importorskip("gymnasium")
-    from dmwm_config import register_configs
-    from hydra import compose, initialize_config_dir
-
-    from torchrl_dmwm import make_env
-
-    register_configs()
-    env = make_env("gym:Pendulum-v1")
-    with initialize_config_dir(str(SCRIPT.parent / "config"), version_base=None):
-        cfg = compose("config", overrides=overrides)
+    env, (cfg,) = pendulum_and_configs(overrides)
     agent = script.build_agent(cfg, env)
     return cfg, agent, script.build_actor_critic(cfg, agent, env)
 
