@@ -656,10 +656,17 @@ def check_replay_on_disk(replay_dir: Path, metadata: dict[str, bytes]) -> None:
                 )
 
 
-def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
+def resolve_run(
+    cfg: DictConfig, held: contextlib.ExitStack
+) -> tuple[DictConfig, Path, dict | None]:
     """A fresh run lives in Hydra's output dir; ``resume=DIR`` reloads DIR's checkpoint.
 
+    The run dir is held (:func:`hold_run_dir`, entered on ``held``) before its checkpoint is
+    read, so a resume never goes on from a state that the process training into the run is
+    about to replace.
+
     Raises:
+        RuntimeError: another process holds the run dir.
         FileExistsError: a fresh run into a dir that already holds a run.
         FileNotFoundError: on resume, no checkpoint or no replay directory.
         ValueError: on resume, an override other than the budgets, a budget already spent, or
@@ -677,6 +684,7 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
                 f"resume: only {', '.join(RESUME_OVERRIDES[1:])} can be overridden, the run "
                 f"fixes the rest; got {' '.join(fixed)}."
             )
+        held.enter_context(hold_run_dir(run_dir))
         state = read_checkpoint(run_dir / CHECKPOINT_FILE)
         if missing := [k for k in RESUME_STATE if k not in state]:
             raise ValueError(
@@ -715,6 +723,7 @@ def resolve_run(cfg: DictConfig) -> tuple[DictConfig, Path, dict | None]:
             f"{hint}."
         )
     run_dir.mkdir(parents=True, exist_ok=True)
+    held.enter_context(hold_run_dir(run_dir))
     return cfg, run_dir, None
 
 
@@ -1103,8 +1112,8 @@ def train(cfg: DictConfig, run_dir: Path, state: dict | None) -> dict:
 @hydra.main(config_path="config", config_name="config", version_base=None)
 def main(cfg: DictConfig) -> None:
     """Hydra entry point."""
-    resolved, run_dir, state = resolve_run(cfg)
-    with hold_run_dir(run_dir):
+    with contextlib.ExitStack() as held:
+        resolved, run_dir, state = resolve_run(cfg, held)
         save_hydra_record(cfg)
         result = train(resolved, run_dir, state)
     print(json.dumps(result))

@@ -360,10 +360,13 @@ def test_a_fresh_run_into_a_run_dir_and_a_bad_resume_are_refused(tmp_path, scrip
     assert not (tmp_path / "typo").exists()
     stderr = run_failing([f"resume={run_dir / 'checkpoints' / 'last.pt'}"], tmp_path)
     assert "(resume= takes the run dir, not the file)" in stderr
-    # a resume while another process trains into the run (here: this one holds it)
+    # a resume while another process trains into the run (here: this one holds it) is refused
+    # before the checkpoint is read: not judged done on a state the holder is about to replace
     with script.hold_run_dir(run_dir):
-        stderr = run_failing([f"resume={run_dir}", "max_updates=3"], tmp_path)
-    assert f"{run_dir} is in use by another process (pid {os.getpid()})" in stderr
+        for budget in ("max_updates=3", "max_updates=2"):
+            stderr = run_failing([f"resume={run_dir}", budget], tmp_path)
+            assert f"{run_dir} is in use by another process (pid {os.getpid()})" in stderr
+            assert "the run is done" not in stderr
     assert all(p.read_bytes() == content for p, content in written.items())
     # a finished run whose checkpoints and replay were deleted is still a run
     cleared = tmp_path / "cleared"
@@ -738,7 +741,11 @@ def test_a_non_finite_actor_or_value_gradient_stops_before_the_step(script):
     with pytest.raises(FloatingPointError, match="non-finite actor gradient norm \\(inf\\)"):
         script.optimizer_step(loss, optimizer, module, 100.0, "actor")
     assert all(torch.equal(a, b) for a, b in zip(before, module.parameters(), strict=True))
-    # a finite one is clipped to grad_clip and stepped
-    loss = 1e3 * module(torch.ones(1, 3)).sum()
-    assert script.optimizer_step(loss, optimizer, module, 1.0, "actor") > 1.0
-    assert not torch.equal(before[0], module.weight)
+    # a finite one is clipped to grad_clip and stepped: SGD at lr 1 moves the parameters by the
+    # clipped gradient, of norm grad_clip, where the norm before the clip is returned
+    sgd = torch.optim.SGD(module.parameters(), lr=1.0)
+    loss = 1e3 * module(torch.ones(1, 3)).sum()  # gradient norm 1e3 * sqrt(3 + 1)
+    assert script.optimizer_step(loss, sgd, module, 1.0, "actor") == pytest.approx(2e3)
+    params = zip(before, module.parameters(), strict=True)
+    moved = torch.cat([(a - b).flatten() for a, b in params])
+    assert moved.norm().item() == pytest.approx(1.0, rel=1e-5)

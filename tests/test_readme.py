@@ -28,13 +28,14 @@ def test_composition_example_trains(capsys):
     assert 0 < namespace["consistency"] < 1  # LogicConsistency scored the imagination
     printed = re.findall(r"^(\d+) \S+ \S+$", capsys.readouterr().out, flags=re.M)
     # 5 batches of 50 frames, 3 updates on each after the two seed batches: 9 steps of every
-    # optimiser, and each reported
+    # optimiser (the transition one too: DMWMLoss has the actor, so the imagination feedback),
+    # and each reported
     assert printed == ["2"] * 3 + ["3"] * 3 + ["4"] * 3
-    optimizers = [*namespace["model_optim"].optimizers.values()]
-    optimizers += [namespace["actor_optim"], namespace["value_optim"]]
-    for optimizer in optimizers:
-        steps = {float(s["step"]) for s in optimizer.state.values() if "step" in s}
-        assert steps == {9.0} or (not steps and optimizer.state == {}), optimizer
+    optimizers = dict(namespace["model_optim"].optimizers)
+    optimizers |= {"actor": namespace["actor_optim"], "value": namespace["value_optim"]}
+    for name, optimizer in optimizers.items():
+        steps = [float(s["step"]) for s in optimizer.state.values()]
+        assert steps and set(steps) == {9.0}, name
 
 
 def test_readme_main_command_names_the_example():
