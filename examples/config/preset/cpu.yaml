@@ -31,7 +31,7 @@ linn:
   depth: 10
 feedback:
   # Not the paper's (1, 1): on these state tasks the S2 -> S1 feedback cost return at every weight
-  # tried, the imagination term most. Mean of the last five evals (25k-50k), seeds 0 and 1,
+  # tried, the imagination term most. Mean of the last five evals (30k-50k), seeds 0 and 1,
   # swingup / balance: weights (1, 1) 335 / 381, (0.1, 0.1) 348 / 457, (0.1, 0) 377 / 513;
   # dreamer (0, 0) 435 / 559 (docs/results/README.md).
   posterior: 0.1

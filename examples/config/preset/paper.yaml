@@ -26,7 +26,8 @@ linn:
   weight_decay: 1.0e-5
   # The paper's SGD 1e-2 without negatives. On a run's posterior features LINN then collapsed to
   # IMPLY = T (AUC 0.48 after 500 steps, benchmarks/linn_on_replay.py); the schema's default,
-  # `linn.optimizer=adam linn.negatives=4` (AUC 0.94), is the override to use instead.
+  # Adam 1e-3 with 4 negatives (AUC 0.94), is the override to use instead:
+  # `linn.optimizer=adam linn.lr=1e-3 linn.negatives=4` (this preset pins lr 1e-2).
   optimizer: sgd
   lr: 1.0e-2
   negatives: 0
