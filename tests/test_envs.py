@@ -350,6 +350,17 @@ def test_out_of_bounds_actions_are_clipped(name, oob, clipped):
         assert torch.equal(a["reward"], b["reward"])
 
 
+def test_gym_gets_the_clipped_action():
+    # Pendulum clips its torque itself: what reaches gym's step shows the env's own clip
+    env = make_env("gym:Pendulum-v1", seed=0)
+    pendulum = env.base_env._env.unwrapped
+    received, step = [], pendulum.step
+    pendulum.step = lambda action: received.append(np.array(action)) or step(action)
+    td = env.reset()
+    env.step(td.set("action", torch.full((1,), 9.0)))
+    np.testing.assert_array_equal(np.concatenate(received), [2.0])
+
+
 def test_out_of_bounds_multidim_clipped_per_dimension():
     name = "cheetah-run"
     oob = torch.tensor([3.0, -2.0, 0.5, -0.25, 1.5, -9.0])
@@ -368,7 +379,7 @@ def test_wrong_action_shape_raises(name):
     env = make_env(name, seed=0)
     td = env.reset()
     td["action"] = torch.zeros(3)
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match=r"action has shape \(3,\), the action spec expects"):
         env.step(td)
 
 

@@ -276,6 +276,10 @@ class TestMetrics:
         agent, episodes = trained
         features, actions = posterior_transitions(agent.world_model, episodes)
         assert features.shape[:2] == (3, STEPS) and actions.shape[:2] == (3, STEPS - 1)
+        # features_t -> features_{t+1} is made by action[t + 1] (as DMWMLoss pairs them)
+        assert torch.equal(actions, episodes["action"][:, 1:])
+        posterior = filter_posterior(agent.world_model, episodes)["next", "features"]
+        torch.testing.assert_close(features, posterior)
         regs = regulariser_satisfaction(agent.linn, features, actions)
         assert sorted(regs) == sorted([f"r{i}" for i in range(1, 15)] + ["mean"])
         linn, training = agent.linn, agent.linn.training

@@ -136,8 +136,8 @@ class TestGradMPC:
         planner._plan = torch.linspace(-0.8, 0.8, 5).reshape(1, 5, 1).expand(2, 5, 1).clone()
         td["is_init"] = torch.tensor([[False], [True]])
         planner(td)
-        expected = torch.linspace(-0.8, 0.8, 5)[1:]
-        torch.testing.assert_close(planner._plan[0, :4, 0], expected)
+        expected = torch.tensor([-0.4, 0.0, 0.4, 0.8, 0.0])  # shifted, the centre appended
+        torch.testing.assert_close(planner._plan[0, :, 0], expected)
         torch.testing.assert_close(planner._plan[1, :, 0], torch.zeros(5))
 
     def test_missing_key_raises(self):
@@ -181,17 +181,42 @@ def test_imagined_return_discounts_rewards_and_the_bootstrap_value():
     torch.testing.assert_close(returns, torch.full((3,), expected))
 
 
+def test_imagined_return_is_the_discounted_return_of_a_mean_rollout_of_the_env():
+    from torchrl_dmwm.modules.actor_critic import make_value
+
+    torch.manual_seed(3)
+    wm = DMWMWorldModel((5,), 1, **SIZES)  # random heads: the reward depends on the latent
+    value = make_value(state_dim=4, belief_dim=16, num_cells=8)
+    gamma, horizon = 0.8, 4
+    env = DMWMImaginationEnv(wm, sample=False)
+    planner = GradMPCPlanner(env, planning_horizon=horizon, gamma=gamma, value=value)
+    td, actions = starts(3), torch.rand(3, horizon, 1) * 2 - 1
+    with torch.no_grad():
+        returns = planner.imagined_return(td["state"], td["belief"], actions)
+        step = env.reset(td.clone())
+        expected = torch.zeros(3)
+        for k in range(horizon):  # r(s_{k+1}) of the prior mean after action k
+            step = env.step(step.set("action", actions[:, k]))
+            expected += gamma**k * step["next", "reward"].squeeze(-1)
+            step = step["next"]
+        expected += gamma**horizon * value(step["state"], step["belief"]).squeeze(-1)
+    torch.testing.assert_close(returns, expected)
+
+
 def test_an_unbounded_action_spec_plans_around_zero_with_unit_width():
     from torchrl.data import Unbounded
 
     wm = DMWMWorldModel((5,), 1, **SIZES)
     env = DMWMImaginationEnv(wm, action_spec=Unbounded((1,)))  # bounds: finfo's extremes
-    planner = GradMPCPlanner(env, planning_horizon=3, num_candidates=64, optim_steps=0)
+    planner = GradMPCPlanner(env, planning_horizon=3, num_candidates=500, optim_steps=0)
+    scored, imagined_return = [], planner.imagined_return
+    planner.imagined_return = lambda s, b, a: scored.append(a.detach()) or imagined_return(s, b, a)
     torch.manual_seed(0)
     planner(starts(4))
-    plan = planner._plan
-    assert torch.isfinite(plan).all() and plan.abs().max() < 3  # init_std 0.3 x width 1
-    assert plan.std() > 0.05
+    (draws,) = scored  # init_std 0.3 x half width 1 around 0
+    assert torch.isfinite(draws).all() and torch.isfinite(planner._plan).all()
+    assert draws.mean().item() == pytest.approx(0.0, abs=0.01)
+    assert draws.std().item() == pytest.approx(0.3, rel=0.05)
 
 
 def test_float64_action_bounds_plan_and_act_in_the_models_float32():
@@ -323,11 +348,17 @@ def test_candidates_centre_on_bounds_that_are_not_centred_on_zero():
     spec = Bounded(0.5, 1.0, shape=(1,))
     env = DMWMImaginationEnv(DMWMWorldModel((5,), 1, **SIZES), action_spec=spec)
     planner = GradMPCPlanner(env, planning_horizon=3, num_candidates=2000, optim_steps=0)
+    scored, imagined_return = [], planner.imagined_return
+    planner.imagined_return = lambda s, b, a: scored.append(a.detach()) or imagined_return(s, b, a)
     torch.manual_seed(7)
     planner(starts(1))
     # init_std 0.3 of the half width 0.25 around 0.75: within the bounds, not piled on 0.5
-    draws = planner._plan
+    (draws,) = scored
+    assert draws.shape == (1, 2000, 3, 1)
     assert draws.min() >= 0.5 and draws.max() <= 1.0
+    assert draws.mean().item() == pytest.approx(0.75, abs=0.01)
+    assert draws.std().item() == pytest.approx(0.3 * 0.25, rel=0.05)
+    del planner.imagined_return
     planner.init_std, planner.num_candidates = 0.0, 1
     planner.reset_plan()
     torch.testing.assert_close(planner(starts(1))["action"], torch.full((1, 1), 0.75))
