@@ -123,6 +123,13 @@ class TestMetrics:
         alone = consistency_per_episode(agent, episodes, (5,), starts_per_episode=4)
         assert per_episode[5].shape == (3,)
         torch.testing.assert_close(per_episode[5], alone[5])
+        # by horizon: mean and population std over the episodes' scores, each under its own H
+        for horizon in (5, 40):
+            scores = per_episode[horizon]
+            assert out[horizon] == pytest.approx(
+                (scores.mean().item(), scores.std(unbiased=False).item()), rel=1e-6
+            )
+        assert not torch.allclose(per_episode[5], per_episode[40])
         # the score of H = 5: C(phi^alpha) over the first 5 imagined steps from each start, in
         # LINN's deterministic order, averaged over an episode's 4 starts
         state, belief = _posterior_starts(agent.world_model, episodes, 4)
@@ -629,7 +636,13 @@ class TestRuns:
         text = (out / "report.md").read_text()
         for run in runs:
             assert str(run) in text
-        assert "dmwm_ac" in text and "dreamer" in text and "H=2" in text and "H=5" in text
+        assert "H=2" in text and "H=5" in text
+        # each run's row holds its own final and best return (dmwm_ac's 5 higher)
+        for algo, final in (("dmwm_ac", "35.0"), ("dreamer", "30.0")):
+            lines = text.splitlines()
+            (row,) = [line for line in lines if line.startswith("| `") and algo in line]
+            cells = [c.strip() for c in row.strip("|").split("|")]
+            assert cells[1] == algo and cells[7:11] == [final, final, "4000", "20"], row
         assert "discrimination AUC" in text
         for name in (
             "returns_env_steps",
