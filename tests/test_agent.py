@@ -23,6 +23,25 @@ def agent():
     return DMWMAgent((5,), [-2.0], [2.0], **SIZES)
 
 
+def test_every_constructor_argument_survives_the_round_trip():
+    # settings that change no tensor shape: weights alone would not show them lost
+    agent = DMWMAgent(
+        (5,),
+        [-1.0, 0.5],
+        [2.0, 1.5],
+        world_model={**SIZES["world_model"], "min_std": 0.3, "continuation": True},
+        linn={**SIZES["linn"], "kappa": 5.0, "negatives": 2, "input_swap": False},
+        actor={**SIZES["actor"], "min_std": 0.2},
+        value=SIZES["value"],
+    )
+    rebuilt = DMWMAgent.from_checkpoint(agent.checkpoint())
+    assert rebuilt.init_kwargs == agent.init_kwargs and same_weights(rebuilt, agent)
+    assert rebuilt.linn.kappa == 5.0 and rebuilt.linn.negatives == 2
+    assert rebuilt.linn.and_op.deterministic  # input_swap=False
+    for bound, expected in (("low", [-1.0, 0.5]), ("high", [2.0, 1.5])):
+        assert torch.equal(getattr(rebuilt.action_spec.space, bound), torch.tensor(expected))
+
+
 def test_round_trip_from_the_dict_and_both_file_layouts(agent, tmp_path):
     assert same_weights(DMWMAgent.from_checkpoint(agent.checkpoint()), agent)
     # the training script's last.pt, loaded by the user
