@@ -383,8 +383,25 @@ class TestMetrics:
             agent.linn.train(training)
         if source == "posterior":  # the episodes' last α transitions
             torch.testing.assert_close(heatmap, posterior)
-        else:  # α imagined steps from posterior starts: other features
-            assert not torch.allclose(heatmap, posterior)
+            return
+        # α imagined steps from 4 posterior starts an episode, the prior noise seeded by seed
+        assert not torch.allclose(heatmap, posterior)
+        state, belief = _posterior_starts(agent.world_model, episodes, 4)
+        with torch.no_grad():
+            rollout = imagine(
+                agent.world_model,
+                agent.actor,
+                state,
+                belief,
+                DEPTH,
+                generator=torch.Generator().manual_seed(0),
+            )
+            imagined = agent.linn.eval().interpret(*rollout)
+            agent.linn.train(training)
+        torch.testing.assert_close(heatmap, imagined)
+        other_seed = logic_heatmap(agent, episodes, source=source, seed=1)
+        assert not torch.allclose(other_seed, heatmap)
+        torch.testing.assert_close(logic_heatmap(agent, episodes, source=source), heatmap)
 
 
 def test_window_indices_stay_on_the_episodes_device():
@@ -413,10 +430,12 @@ def test_imagination_video():
     state, belief = post["next", "state"][0], post["next", "belief"][0]
     with torch.no_grad():
         reco = postprocess_pixels(wm.decoder(state, belief), wm.bit_depth)
-        mean, _, _, next_belief = wm.prior(state[-1:], belief[-1:], episode["action"][3:4])
-        predicted = postprocess_pixels(wm.decoder(mean, next_belief), wm.bit_depth)
+        state, belief, predicted = state[-1:], belief[-1:], []
+        for t in range(3, steps):  # each step's own action, from the prior mean
+            state, _, _, belief = wm.prior(state, belief, episode["action"][t : t + 1])
+            predicted.append(postprocess_pixels(wm.decoder(state, belief), wm.bit_depth))
     assert torch.equal(video[:3, ..., 64:], reco)
-    assert torch.equal(video[3:4, ..., 64:], predicted)
+    assert torch.equal(video[3:, ..., 64:], torch.cat(predicted))
     with pytest.raises(ValueError, match="context must be in"):
         imagination_video(wm, episode, context=0)
     with pytest.raises(ValueError, match="pixel world model"):
