@@ -67,6 +67,35 @@ class TestPolicy:
         torch.testing.assert_close(states[0], mean)
         assert (states[0] - states[1]).abs().max() > 1e-3
 
+    def test_pixels_are_encoded_without_the_training_noise(self):
+        from tensordict import TensorDict
+        from torchrl.data import Bounded
+
+        spec = Bounded(-1.0, 1.0, shape=(1,))
+        wm = DMWMWorldModel((3, 64, 64), 1, cnn_channels=4, **{**SIZES, "embedding_dim": 128})
+        actor = make_actor(spec, state_dim=4, belief_dim=16, num_cells=16)
+        policy = make_policy(wm, actor, spec, exploration_noise=0.0)
+        td = TensorDict(
+            {
+                "pixels": torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8),
+                "state": torch.zeros(2, 4),
+                "belief": torch.randn(2, 16).tanh(),
+                "is_init": torch.zeros(2, 1, dtype=torch.bool),
+            },
+            [2],
+        )
+        wm.train()  # as during training: the encoder's dequantisation noise is on
+        with torch.no_grad():
+            assert not torch.equal(wm.encoder(td["pixels"])[0], wm.encoder(td["pixels"])[0])
+            with set_exploration_type(ExplorationType.DETERMINISTIC):
+                states = [policy(td.clone())["state"] for _ in range(2)]
+            wm.encoder.eval()
+            mean = wm.posterior(td["belief"], wm.encoder(td["pixels"])[0])[0]
+            wm.encoder.train()
+        torch.testing.assert_close(states[0], states[1], rtol=0, atol=0)
+        torch.testing.assert_close(states[0], mean)
+        assert wm.encoder.training  # left in the mode it had
+
     def test_noise_only_when_exploring_and_actions_clipped(self):
         env, _, policy = make_setup(exploration_noise=10.0)
         td = env.reset()
