@@ -384,7 +384,8 @@ def test_bf16_autocast_keeps_the_fused_chain():
     assert transform.fused
     consistency = data["next", "logic", "consistency"]
     assert consistency.dtype == torch.float32 and data["next", "reward"].dtype == torch.float32
-    torch.testing.assert_close(consistency[..., 0], expected, atol=2e-2, rtol=0)
+    # bf16 rounding moved the scores by at most 9.1e-4 over 20 seeds (untrained sizes as here)
+    torch.testing.assert_close(consistency[..., 0], expected, atol=3e-3, rtol=0)
 
 
 def test_fused_scorer_falls_back_to_linn_operators_when_the_check_fails(monkeypatch):
@@ -431,7 +432,7 @@ def test_window_survives_switching_autocast_mid_rollout():
         return torch.autocast("cpu", torch.bfloat16, enabled=t % 3 == 1)
 
     data = step_by_step(env, actor, make_starts(4), 8, bf16)
-    assert_matches_batch(linn, data, atol=2e-2)
+    assert_matches_batch(linn, data, atol=3e-3)  # rounding: at most 7.4e-4 over 20 seeds
     assert env.transform.fused and env.transform._scorer is not None
 
 
