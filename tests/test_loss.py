@@ -337,6 +337,53 @@ class TestLossTerms:
         assert "loss_feedback_imagination" not in out.keys()
 
 
+def test_kl_terms_train_one_side_each_and_free_nats_clamp_each_step():
+    # Eq. 3's KL split as in DreamerV3: dyn = KL(sg(q) || p) trains the prior only, rep =
+    # KL(q || sg(p)) the posterior only; free nats clamp each step's KL (summed over the state)
+    loss, *_ = make_loss(actor=False, dyn_weight=0.5, rep_weight=0.1)
+    torch.manual_seed(0)
+    shape = (2, 3, 4)
+    prior_mean, prior_std = torch.randn(shape), torch.rand(shape) + 0.5
+    post_mean, post_std = prior_mean + torch.randn(shape), torch.rand(shape) + 0.5
+    leaves = [t.requires_grad_() for t in (prior_mean, prior_std, post_mean, post_std)]
+    kl = (
+        (prior_std / post_std).log()
+        + (post_std**2 + (post_mean - prior_mean) ** 2) / (2 * prior_std**2)
+        - 0.5
+    ).sum(-1)  # [2, 3], closed form
+    sorted_kl = kl.detach().flatten().sort().values
+    loss.free_nats = sorted_kl[2:4].mean().item()  # three steps below it, three above
+    clamped = kl.detach() < loss.free_nats
+    assert clamped.any() and not clamped.all()
+    zeros = torch.zeros(2, 3, 5)
+    data = TensorDict(
+        {
+            ("next", "prior_mean"): prior_mean,
+            ("next", "prior_std"): prior_std,
+            ("next", "posterior_mean"): post_mean,
+            ("next", "posterior_std"): post_std,
+            ("next", "reco_observation"): zeros,
+            ("next", "observation_target"): zeros,
+            ("next", "reward"): torch.zeros(2, 3, 1),
+        },
+        [2, 3],
+    )
+    out = loss._model_losses(data, torch.zeros(2, 3, 1))
+    expected = kl.detach().clamp_min(loss.free_nats).mean()
+    torch.testing.assert_close(out["loss_model_dyn"], 0.5 * expected)
+    torch.testing.assert_close(out["loss_model_rep"], 0.1 * expected)
+    torch.testing.assert_close(out["kl"], kl.detach().mean())  # logged unclamped
+    for term, trained in (("loss_model_dyn", (0, 1)), ("loss_model_rep", (2, 3))):
+        grads = torch.autograd.grad(out[term], leaves, allow_unused=True, retain_graph=True)
+        for i, grad in enumerate(grads):
+            if i not in trained:
+                assert grad is None or not grad.any(), (term, i)
+                continue
+            per_step = grad.abs().sum(-1)
+            assert not per_step[clamped].any(), term  # a clamped step passes no gradient
+            assert (per_step[~clamped] > 0).all(), term
+
+
 class TestDreamerBaselineEquivalence:
     def _torchrl_loss(self, wm, free_nats, pixels):
         reference = DreamerModelLoss(wm, free_nats=free_nats)
