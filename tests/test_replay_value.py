@@ -8,12 +8,14 @@ from torchrl_dmwm.modules.actor_critic import make_value
 from torchrl_dmwm.objectives import make_slow_value, replay_value_loss
 
 
-def replay_batch(batch=3, length=6, terminated_at=None, generator=None):
+def replay_batch(batch=3, length=6, terminated_at=None, truncated_at=None, generator=None):
     gen = generator or torch.Generator().manual_seed(0)
     done = torch.zeros(batch, length, 1, dtype=torch.bool)
     terminated = done.clone()
     if terminated_at is not None:
         done[:, terminated_at] = terminated[:, terminated_at] = True
+    if truncated_at is not None:  # a time limit: the episode ends, its last state has a value
+        done[:, truncated_at] = True
     return TensorDict(
         {
             "next": {
@@ -29,15 +31,20 @@ def replay_batch(batch=3, length=6, terminated_at=None, generator=None):
 
 
 def reference_loss(value, batch, gamma, lmbda, bootstrap=None):
-    """Per-t loop: R_t = r_{t+1} + γ (1 - term_{t+1}) ((1 - λ) v_{t+1} + λ R_{t+1})."""
+    """Per-t loop: R_t = r_{t+1} + γ (1 - term_{t+1}) ((1 - λ) v_{t+1} + λ R_{t+1}).
+
+    ``R_{t+1}`` is ``v_{t+1}`` where the episode ends at ``t + 1`` (``done``): the returns stay in
+    their episode, and a truncated one bootstraps from its last state's value.
+    """
     nxt = batch["next"]
     with torch.no_grad():
         v = (bootstrap or value)(nxt.select("state", "belief").clone())["state_value"]
-    reward, term = nxt["reward"], nxt["terminated"].float()
+    reward, term, done = nxt["reward"], nxt["terminated"].float(), nxt["done"].float()
     length = batch.shape[-1]
     targets = [None] * (length - 1)
     following = v[:, -1]  # R_{L-1} := v_{L-1}
     for t in range(length - 2, -1, -1):
+        following = done[:, t + 1] * v[:, t + 1] + (1 - done[:, t + 1]) * following
         targets[t] = reward[:, t + 1] + gamma * (1 - term[:, t + 1]) * (
             (1 - lmbda) * v[:, t + 1] + lmbda * following
         )
@@ -48,15 +55,30 @@ def reference_loss(value, batch, gamma, lmbda, bootstrap=None):
     return (values[:, :-1] - target)[kept].square().mean()
 
 
-@pytest.mark.parametrize("terminated_at", [None, 3])
+@pytest.mark.parametrize("ends", [{}, {"terminated_at": 3}, {"truncated_at": 3}])
 @pytest.mark.parametrize("lmbda", [0.0, 0.95, 1.0])
-def test_matches_a_per_step_reference(terminated_at, lmbda):
+def test_matches_a_per_step_reference_in_value_and_gradient(ends, lmbda):
     torch.manual_seed(0)
     value = make_value(state_dim=4, belief_dim=16, num_cells=16)
-    batch = replay_batch(terminated_at=terminated_at)
+    batch = replay_batch(**ends)
     got = replay_value_loss(value, batch, gamma=0.9, lmbda=lmbda)
     expected = reference_loss(value, batch, gamma=0.9, lmbda=lmbda)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    # a semi-gradient: the returns, bootstrapped from v itself, are held out of it
+    params = list(value.parameters())
+    grads = torch.autograd.grad(got, params), torch.autograd.grad(expected, params)
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_a_truncated_episode_bootstraps_where_a_terminated_one_stops():
+    torch.manual_seed(0)
+    value = make_value(state_dim=4, belief_dim=16, num_cells=16)
+    losses = [
+        replay_value_loss(value, replay_batch(**end), gamma=0.9, lmbda=0.95)
+        for end in ({"terminated_at": 3}, {"truncated_at": 3})
+    ]
+    assert not torch.allclose(*losses)  # v(s_3) enters the truncated returns only
 
 
 def test_a_bootstrap_network_gives_the_returns_their_values_and_gets_no_gradient():
