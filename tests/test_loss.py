@@ -202,6 +202,18 @@ class TestLossTerms:
         assert touched(linn)
         assert not touched(actor)
 
+    def test_linn_learns_each_posterior_transition_with_the_action_that_made_it(self, monkeypatch):
+        # features_t -> features_{t+1} is made by action[t + 1]: LINN gets action[:, 1:]
+        loss, _, linn, _ = make_loss()
+        batch = make_batch()
+        seen, linn_loss = [], linn.loss
+        monkeypatch.setattr(linn, "loss", lambda f, a: seen.append((f, a)) or linn_loss(f, a))
+        loss(batch)
+        ((features, actions),) = seen
+        torch.testing.assert_close(actions, batch["action"][:, 1:])
+        posterior = torch.cat([batch["next", "belief"], batch["next", "state"]], -1)
+        torch.testing.assert_close(features, posterior)
+
     def test_posterior_starts_written_back_detached(self):
         loss, wm, *_ = make_loss()
         batch = make_batch()
@@ -209,6 +221,7 @@ class TestLossTerms:
         assert batch["next", "state"].shape == (3, 6, 4)
         assert batch["next", "belief"].shape == (3, 6, 16)
         assert not batch["next", "state"].requires_grad
+        assert not batch["next", "belief"].requires_grad
 
     @pytest.mark.parametrize("weight", ALL_WEIGHTS)
     def test_each_weight_scales_its_own_terms_only(self, weight):
