@@ -295,8 +295,19 @@ class TestLossTerms:
             return logic_loss(features, actions, **kwargs)
 
         monkeypatch.setattr(linn, "logic_loss", spy)
+        prior_calls, prior_forward = [], wm.prior.forward
+
+        def prior_spy(*args):
+            outputs = prior_forward(*args)
+            prior_calls.append([t.detach() for t in (*args, *outputs)])
+            return outputs
+
+        monkeypatch.setattr(wm.prior, "forward", prior_spy)
+        acted = []
+        hook = loss.actor.register_forward_hook(lambda m, i, out: acted.append(out.clone()))
         batch = make_batch()  # 3 x 6 posterior states
         out = loss(batch)
+        hook.remove()
         n = 18 if starts is None else starts
         features, actions = seen["features"], seen["actions"]
         assert features.shape == (n, 4 + 1, wm.feature_dim) and actions.shape == (n, 4, 2)
@@ -305,12 +316,18 @@ class TestLossTerms:
         posterior = torch.cat([batch["next", "belief"], batch["next", "state"]], -1).flatten(0, 1)
         matches = (features[:, 0, None] == posterior[None]).all(-1)
         assert (matches.sum(1) == 1).all() and matches.any(0).sum() == n
-        # each step is the prior's under the actor's action (the belief is deterministic)
+        # each step is the prior's sample under the actor's action on the step's latent
         belief, state = features.split([16, 4], -1)
-        with torch.no_grad():
-            for t in range(4):
-                next_belief = wm.prior(state[:, t], belief[:, t], actions[:, t])[3]
-                torch.testing.assert_close(next_belief, belief[:, t + 1])
+        assert len(acted) == 4
+        for t, (call, td) in enumerate(zip(prior_calls[-4:], acted, strict=True)):
+            prev_state, prev_belief, action, _, _, next_state, next_belief = call
+            torch.testing.assert_close(prev_state, state[:, t])
+            torch.testing.assert_close(prev_belief, belief[:, t])
+            torch.testing.assert_close(td["state"], state[:, t])
+            torch.testing.assert_close(td["action"], actions[:, t])
+            torch.testing.assert_close(action, actions[:, t])
+            torch.testing.assert_close(next_state, state[:, t + 1])
+            torch.testing.assert_close(next_belief, belief[:, t + 1])
         assert actions.abs().max() <= 1 and actions.std() > 0
         assert out["loss_feedback_imagination"].requires_grad
 
