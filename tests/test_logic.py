@@ -241,6 +241,22 @@ def test_loss_terms_match_reference(sum_depths, depth, steps, cross):
     torch.testing.assert_close(out["consistency"], mean_sim, atol=1e-5, rtol=1e-5)
 
 
+def test_the_regulariser_term_weighs_the_laws_and_the_vector_norms():
+    # Eq. 13 with weights large enough to see: beta_reg * mean r_i + beta_l2 * mean ||v||^2
+    # over every state and action embedding
+    linn = make_linn(beta_reg=0.5, beta_l2=2.0).eval()
+    features, actions = torch.randn(3, 5, F_DIM), torch.randn(3, 4, A_DIM)
+    out = linn.loss(features, actions)
+    with torch.no_grad():
+        v = linn.embed_state(features)  # [3, 5, D]
+        m = linn.embed_action(features[:, :-1], actions)  # [3, 4, D]
+    vectors = torch.cat([v.reshape(-1, D), m.reshape(-1, D)])
+    l2 = vectors.square().sum(-1).mean()
+    torch.testing.assert_close(out["l2"], l2)
+    laws = torch.stack([out[f"r{i}"] for i in range(1, 15)]).mean()
+    torch.testing.assert_close(out["loss_logic_reg"], 0.5 * laws + 2.0 * l2)
+
+
 @pytest.mark.parametrize("sum_depths", [True, False])
 @pytest.mark.parametrize("negatives", [0, 2])
 def test_logic_loss_is_the_loss_without_regularisers(sum_depths, negatives):
