@@ -645,6 +645,19 @@ class TestTraining:
         moved = torch.nn.utils.parameters_to_vector(linn.parameters()) - before
         assert norms["logic"] > 1e-2  # the clip bites
         torch.testing.assert_close(torch.linalg.vector_norm(moved).item(), 1e-3, rtol=1e-3, atol=0)
+        # System 1 and the transition feedback alike (they share the prior and GRU: the other
+        # group steps at lr 0, so what moves is the group's own clipped gradient)
+        for group, other in (("model", "transition"), ("transition", "model")):
+            params = optim.params[group]
+            optim.optimizers[group] = torch.optim.SGD(params, lr=1.0)
+            optim.optimizers[other] = torch.optim.SGD(optim.params[other], lr=0.0)
+            before = torch.nn.utils.parameters_to_vector(params).clone()
+            norms = optim.step(loss(make_batch()))
+            moved = torch.nn.utils.parameters_to_vector(params) - before
+            assert norms[group] > 1e-2, group
+            torch.testing.assert_close(
+                torch.linalg.vector_norm(moved).item(), 1e-3, rtol=1e-3, atol=0
+            )
 
     def test_a_non_finite_gradient_moves_no_parameter(self):
         loss, wm, linn, _ = make_loss()
