@@ -270,12 +270,16 @@ class TestWorldModel:
             {"state": torch.randn(7, 4), "belief": torch.randn(7, 16), "action": torch.rand(7, 2)},
             [7],
         )
-        mean, _, _, belief = wm.prior(td["state"], td["belief"], td["action"])
+        mean, std, _, belief = wm.prior(td["state"], td["belief"], td["action"])
         out = step(td.clone())
         torch.testing.assert_close(out["state"], mean)
         torch.testing.assert_close(out["belief"], belief)
-        nested = wm.prior_step(out_prefix=("next",))(td.clone())
-        torch.testing.assert_close(nested["next", "belief"], belief)
+        # sample=True (the default): z ~ N(mean, std) of the same prior
+        many = TensorDict({k: v[:1].expand(4000, *v.shape[1:]) for k, v in td.items()}, [4000])
+        nested = wm.prior_step(out_prefix=("next",))(many)
+        torch.testing.assert_close(nested["next", "belief"], belief[:1].expand(4000, -1))
+        noise = (nested["next", "state"] - mean[:1]) / std[:1]
+        assert noise.mean(0).abs().max() < 0.1 and (noise.std(0) - 1).abs().max() < 0.1
         # [B, T] and [] starts: the same transition as the flat batch
         grid = step(td[:6].clone().reshape(2, 3))
         torch.testing.assert_close(grid["state"], mean[:6].reshape(2, 3, -1))
