@@ -326,6 +326,28 @@ def test_negatives_are_folded_into_the_logic_loss(sum_depths):
     out["loss_s2"].backward()
 
 
+@pytest.mark.parametrize("sum_depths", [True, False])
+def test_negatives_term_matches_a_reference_bce(sum_depths, monkeypatch):
+    # -log Sim(phi, T) - mean_n log(1 - Sim(phi_n, T)), phi_n implying a mismatched next state,
+    # averaged over the steps and summed over the depths (or the deepest only)
+    linn = make_linn(depth=2, negatives=3, sum_depths=sum_depths).eval()
+    features, actions = torch.randn(4, 5, F_DIM), torch.randn(4, 4, A_DIM)
+    drawn, mismatched = [], linn._mismatched
+    monkeypatch.setattr(linn, "_mismatched", lambda *a: drawn.append(mismatched(*a)) or drawn[-1])
+    out = linn.loss(features, actions)
+    (wrong,) = drawn  # [3, 4, 4, D]: the negatives the loss drew
+    with torch.no_grad():
+        c = torch.stack([linn.compose(features[:, t], actions[:, t]) for t in range(4)], -2)
+        chains = reference_chain(linn, c)  # [3 depths, 4, 4, D]
+        phi = reference_implications(linn, features, actions)
+        phi_neg = linn.logic_imply(chains.unsqueeze(1), wrong.unsqueeze(0))  # [depth, n, ...]
+        sim, sim_neg = linn.sim(phi, linn.true_vector), linn.sim(phi_neg, linn.true_vector)
+        bce = -sim.log() - (1 - sim_neg).log().mean(1)  # [depth, 4, 4]
+        per_depth = bce.mean((1, 2))
+    expected = per_depth.sum() if sum_depths else per_depth[-1]
+    torch.testing.assert_close(out["logic_negatives"], expected, atol=1e-5, rtol=1e-5)
+
+
 def test_trajectory_negatives_come_from_the_own_trajectory_at_another_step():
     linn = make_linn(negatives=5, negatives_from="trajectory")
     # v_next[b, t] = (b, t, ...): every entry names its own position
