@@ -326,6 +326,40 @@ def test_negatives_are_folded_into_the_logic_loss(sum_depths):
     out["loss_s2"].backward()
 
 
+def test_the_regularisers_see_every_state_action_and_chain_embedding(monkeypatch):
+    # W (DESIGN §2): the v_t (next states included), the m_t and the distinct conjunctions
+    # chain^k_t, t >= k; a stratified subsample of reg_samples in thirds when larger
+    linn = make_linn(depth=2, reg_samples=4096).eval()
+    features, actions = torch.randn(3, 5, F_DIM), torch.randn(3, 4, A_DIM)
+    seen, regularisers = [], linn.regularisers
+    monkeypatch.setattr(linn, "regularisers", lambda w: seen.append(w) or regularisers(w))
+    with torch.no_grad():
+        v = linn.embed_state(features).reshape(-1, D)  # 15
+        m = linn.embed_action(features[:, :-1], actions).reshape(-1, D)  # 12
+        c = torch.stack([linn.compose(features[:, t], actions[:, t]) for t in range(4)], -2)
+        chains = reference_chain(linn, c)
+        distinct = torch.cat([chains[k, :, k:].reshape(-1, D) for k in range(3)])  # 12 + 9 + 6
+        linn.loss(features, actions)
+        groups = {"states": v, "actions": m, "chains": distinct}
+        (w,) = seen
+        assert w.shape == (15 + 12 + 27, D)
+
+        def dist(rows, group):  # of each row to its nearest vector of the group
+            return (rows[:, None] - group[None]).norm(dim=-1).min(-1).values
+
+        def members(rows, group):  # each row of W is a vector of the group
+            return dist(rows, group).max() < 1e-5
+
+        assert members(w, torch.cat(list(groups.values())))
+        assert all(dist(g, w).max() < 1e-5 for g in groups.values())
+        linn.reg_samples, seen[:] = 9, []
+        linn.loss(features, actions)
+        (w,) = seen
+        assert w.shape == (9, D)
+        for third, group in zip(w.split(3), groups.values(), strict=True):
+            assert members(third, group)
+
+
 @pytest.mark.parametrize("sum_depths", [True, False])
 def test_negatives_term_matches_a_reference_bce(sum_depths, monkeypatch):
     # -log Sim(phi, T) - mean_n log(1 - Sim(phi_n, T)), phi_n implying a mismatched next state,
