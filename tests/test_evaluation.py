@@ -112,6 +112,30 @@ class TestEpisodes:
 
 
 class TestMetrics:
+    @pytest.mark.parametrize("sample", [True, False])
+    def test_imagine_rolls_the_prior_under_the_deterministic_actor(self, trained, sample):
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        agent, _ = trained
+        wm, actor = agent.world_model, agent.actor
+        state = torch.randn(5, wm.state_dim)
+        belief = torch.randn(5, wm.belief_dim).tanh()
+        generator = torch.Generator().manual_seed(0)
+        features, actions = imagine(wm, actor, state, belief, 3, sample=sample, generator=generator)
+        assert features.shape == (5, 4, wm.feature_dim) and actions.shape == (5, 3, 1)
+        assert wm.training and actor.training  # restored after the eval-mode rollout
+        noise = torch.Generator().manual_seed(0)
+        agent.eval()
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            torch.testing.assert_close(features[:, 0], torch.cat([belief, state], -1))
+            for t in range(3):  # a_t from (z_t, h_t), then z_{t+1} ~ N(mean, std) of the prior
+                action = actor(TensorDict({"state": state, "belief": belief}, [5]))["action"]
+                mean, std, _, belief = wm.prior(state, belief, action)
+                state = mean + torch.randn(mean.shape, generator=noise) * std if sample else mean
+                torch.testing.assert_close(actions[:, t], action)
+                torch.testing.assert_close(features[:, t + 1], torch.cat([belief, state], -1))
+        agent.train()
+
     def test_consistency_by_horizon(self, trained):
         agent, episodes = trained
         out = consistency_by_horizon(agent, episodes, (2, 5, 40), starts_per_episode=4)
