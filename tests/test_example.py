@@ -5,6 +5,7 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -151,6 +152,12 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     old = torch.load(ckpt_path, weights_only=False)
     del old["config"]["actor_critic"]["logic_reward_shaping"]
     torch.save(old, ckpt_path)
+    # a twin of the run whose checkpoint holds another torch RNG state (to see it restored)
+    twin = tmp_path / "twin"
+    shutil.copytree(run_dir, twin)
+    twin_ckpt = torch.load(twin / "checkpoints" / "last.pt", weights_only=False)
+    twin_ckpt["rng"]["torch"] = torch.Generator().manual_seed(123).get_state()
+    torch.save(twin_ckpt, twin / "checkpoints" / "last.pt")
     # resume: one more iteration, counters continue, replay data reattached; the device may change
     run([f"resume={run_dir}", "max_updates=3", "progress=false", "device=cpu"], tmp_path)
     resumed = json.loads((run_dir / "summary.json").read_text())
@@ -164,10 +171,13 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     resumed_config = after["config"]
     # the networks and optimisers were reloaded, not rebuilt: Adam counts on from 2 to 3, and
     # one update moves System 1 by about its learning rate (1e-3), not a fresh init's distance
-    for name, steps in {"actor": 3, "value": 3}.items():
-        assert all(s["step"] == steps for s in after["optimizers"][name]["state"].values())
-    model_steps = after["optimizers"]["model"]["model"]["state"].values()
-    assert model_steps and all(s["step"] == 3 for s in model_steps)
+    optimizers = after["optimizers"]
+    states = {name: optimizers[name]["state"] for name in ("actor", "value")}
+    states |= {group: optimizers["model"][group]["state"] for group in optimizers["model"]}
+    assert sorted(states) == ["actor", "logic", "model", "transition", "value"]
+    for name, state in states.items():
+        assert state and all(s["step"] == 3 for s in state.values()), name
+    assert after["counters"]["wall_time_s"] > ckpt["counters"]["wall_time_s"]
     before_weights, after_weights = ckpt["agent"]["state_dict"], after["agent"]["state_dict"]
     moved = [
         (after_weights[k] - before_weights[k]).abs().max().item()
@@ -183,7 +193,9 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     assert resumed["episodes"] == summary["episodes"] + 1
     assert resumed["env_steps"] > summary["env_steps"]
     assert resumed["replay_transitions"] == summary["replay_transitions"] + 12
-    assert len(resumed["eval_history"]) >= len(summary["eval_history"])
+    evals = len(summary["eval_history"])  # kept, and the resumed episode's eval added
+    assert resumed["eval_history"][:evals] == summary["eval_history"]
+    assert len(resumed["eval_history"]) == evals + 1
     # the later best.pt set aside, not lost; best.pt is again the best of the run's history
     aside_best = run_dir / "checkpoints" / f"best_after_checkpoint_{summary['env_steps']}.pt"
     assert torch.load(aside_best, weights_only=False)["eval"] == later_best["eval"]
@@ -196,6 +208,13 @@ def test_state_smoke_run_and_resume(tmp_path, algo, script):
     buffer.loads(run_dir / "replay")
     ids = buffer.storage[: len(buffer)]["collector", "traj_ids"]
     assert ids[-12:].unique().numel() == 1 and ids[-12:].min() > ids[:-12].max()
+    # the RNG states are the checkpoint's: the twin's other torch state samples other batches
+    run([f"resume={twin}", "max_updates=3", "progress=false", "device=cpu"], tmp_path)
+    reco = [
+        (d / "logs" / "scalars" / "train" / "loss_model_reco.csv").read_text().splitlines()[-1]
+        for d in (run_dir, twin)
+    ]
+    assert reco[0] != reco[1]
 
 
 def test_bf16_smoke_run_warns_without_native_bf16(tmp_path):
