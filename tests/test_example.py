@@ -236,7 +236,8 @@ def test_feedback_starts_after_start_env_steps(tmp_path):
     run_dir = tmp_path / "run"
     # seed episode of 12 x 8 = 96 env steps, one update; a second episode (192), one update
     args = [f"hydra.run.dir={run_dir}", *TINY, "feedback.imagination=0.5"]
-    run([*args, "feedback.start_env_steps=150", "eval_every=100"], tmp_path)
+    # on from the update at exactly 192 env steps on (>=), off at 96
+    run([*args, "feedback.start_env_steps=192", "eval_every=100"], tmp_path)
     scalars = run_dir / "logs" / "scalars" / "train"
     for name in ("loss_feedback_posterior", "loss_feedback_imagination"):
         steps = {}
