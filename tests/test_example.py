@@ -690,6 +690,47 @@ def test_the_lambda_returns_bootstrap_from_the_slow_value_that_trails_the_value(
     assert moved == 0 if slow is not None else moved > 1.0
 
 
+def test_the_actor_and_value_steps_minimise_their_losses_with_the_bonus_and_replay_terms(
+    script, monkeypatch
+):
+    # loss_actor - w_H * sum_h H(pi) (mean over starts); loss_value + w_replay * H * replay
+    torch.manual_seed(0)
+    overrides = [
+        "actor_critic.entropy_weight=0.2",
+        "actor_critic.replay_value_weight=0.3",
+        "actor_critic.slow_value_decay=0.9",
+    ]
+    cfg, agent, losses = pendulum_agent_and_losses(script, overrides)
+    optimizers = script.build_actor_critic_optimizers(cfg, agent)
+    stepped, replayed = {}, []
+    step, replay = script.optimizer_step, script.replay_value_loss
+
+    def optimizer_spy(loss, optimizer, module, grad_clip, name):
+        stepped[name] = loss.item()
+        return step(loss, optimizer, module, grad_clip, name)
+
+    def replay_spy(*args, **kwargs):
+        replayed.append(kwargs["bootstrap"])
+        return replay(*args, **kwargs)
+
+    monkeypatch.setattr(script, "optimizer_step", optimizer_spy)
+    monkeypatch.setattr(script, "replay_value_loss", replay_spy)
+    monkeypatch.setattr(
+        script, "imagined_actor_entropy", lambda actor, rollout: torch.full(rollout.shape, 0.5)
+    )
+    metrics, _ = script.actor_critic_step(
+        cfg, agent, losses, optimizers, posterior_batch(cfg), torch.device("cpu")
+    )
+    horizon = cfg.imagination_horizon
+    expected_actor = metrics["train/loss_actor"] - 0.2 * 0.5 * horizon
+    assert stepped["actor"] == pytest.approx(expected_actor, rel=1e-5)
+    expected_value = (
+        metrics["train/loss_value"] + 0.3 * horizon * metrics["train/loss_value_replay"]
+    )
+    assert stepped["value"] == pytest.approx(expected_value, rel=1e-5)
+    assert replayed == [script.slow_value_of(losses)] and replayed[0] is not None
+
+
 def test_the_slow_value_is_checkpointed_and_resumed(tmp_path):
     run_dir = tmp_path / "run"
     slow = ["actor_critic.slow_value_decay=0.9"]
