@@ -745,8 +745,13 @@ def test_the_slow_value_is_checkpointed_and_resumed(tmp_path):
         for k, v in slow_weights.items()
     )
     run([f"resume={run_dir}", "max_updates=3", "progress=false"], tmp_path)
-    resumed = torch.load(ckpt_path, weights_only=False)["slow_value"]
+    after = torch.load(ckpt_path, weights_only=False)
+    resumed = after["slow_value"]
     assert int(resumed["n_averaged"]) == 3  # it went on from the checkpoint's, not from a copy
+    value = after["agent"]["state_dict"]
+    for key, previous in slow_weights.items():  # the EMA of the checkpoint's slow weights
+        expected = 0.9 * previous + 0.1 * value[f"value.{key.removeprefix('module.')}"]
+        torch.testing.assert_close(resumed[key], expected)
 
 
 def test_evaluation_scores_episodes_that_end_early_in_full(script):
