@@ -96,5 +96,5 @@ def test_maximising_it_pulls_a_saturated_actor_off_the_bound():
 
 def test_missing_actor_input_is_named():
     actor = small_actor()
-    with pytest.raises(KeyError, match="belief"):
+    with pytest.raises(KeyError, match="the rollout lacks the actor's inputs \\['belief'\\]"):
         imagined_actor_entropy(actor, imagined().exclude("belief"))

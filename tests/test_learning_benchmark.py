@@ -50,8 +50,16 @@ def test_interrupted_run_resumes_with_the_budgets_only(tmp_path, launched):
 def test_fresh_run_gets_every_extra_argument(tmp_path, launched):
     run_one(tmp_path, ["collect_interval=100", "total_env_steps=100000"])
     (command,) = launched
-    assert command[-2:] == ["collect_interval=100", "total_env_steps=100000"]
-    assert "env=cartpole-swingup" in command and "algo=dmwm_ac" in command
+    run_dir = tmp_path / "cartpole-swingup_dmwm_ac_s0"  # where table() reads it back
+    assert command[2:] == [
+        "progress=false",
+        "env=cartpole-swingup",
+        "algo=dmwm_ac",
+        "seed=0",
+        f"hydra.run.dir={run_dir}",
+        "collect_interval=100",
+        "total_env_steps=100000",
+    ]
 
 
 def test_wants_more():
@@ -75,13 +83,17 @@ def test_table_only_without_a_finished_run_says_so(tmp_path, monkeypatch):
 
 
 def test_the_table_gives_each_seeds_budget_and_no_return_where_a_run_stopped_short(tmp_path):
-    for seed, (steps, final) in enumerate([(100_000, 700.0), (50_000, 500.0)]):
+    runs = [(100_000, 700.0, 0.6, 600.0), (50_000, 500.0, 0.8, 1200.0)]
+    for seed, (steps, final, consistency, wall) in enumerate(runs):
         run = tmp_path / f"cartpole-swingup_dmwm_ac_s{seed}"
         run.mkdir()
         history = [{"env_steps": s, "return_mean": final - 100_000 + s} for s in (50_000, steps)]
         summary = {"env_steps": steps, "final_return": final, "eval_history": history}
-        summary |= {"consistency_by_horizon": {"10": 0.7}, "wall_time_s": 600.0}
+        summary |= {"consistency_by_horizon": {"10": consistency, "30": 0.1}, "wall_time_s": wall}
         (run / "summary.json").write_text(json.dumps(summary))
     table = learning.table(tmp_path, ["cartpole-swingup"], ["dmwm_ac"], [0, 1], 100_000)
-    row = table.splitlines()[-1].split(" | ")
+    header, _, line = table.splitlines()
+    row = line.split(" | ")
+    assert len(row) == len(header.split(" | "))
     assert row[3:6] == ["600.0 ± 100.0", "700.0 at 100k, 500.0 at 50k", "700.0"]
+    assert row[6:] == ["0.700", "15 |"]  # H 10's consistency, minutes of wall time
