@@ -320,7 +320,7 @@ def test_dmwm_gd_refuses_a_value_trained_on_shaped_rewards(tmp_path):
     shaping = "actor_critic.logic_reward_shaping=0.1"
     stderr = run_failing(["algo=dmwm_gd", f"hydra.run.dir={run_dir}", *TINY, shaping], tmp_path)
     assert "the value would hold the shaping bonus that the planner's imagined" in stderr
-    assert not (run_dir / "replay").exists()
+    assert not (run_dir / "checkpoints").exists() and not (run_dir / "replay").exists()
 
 
 def test_multi_async_collector_smoke_run(tmp_path):
@@ -597,7 +597,7 @@ def test_bad_counts_are_refused_before_anything_runs(tmp_path, bad, message):
     run_dir = tmp_path / "run"
     stderr = run_failing(["algo=dreamer", f"hydra.run.dir={run_dir}", *TINY, *bad], tmp_path)
     assert message in stderr
-    assert not (run_dir / "replay").exists()
+    assert not (run_dir / "checkpoints").exists() and not (run_dir / "replay").exists()
 
 
 @pytest.mark.parametrize("logger", ["wandb", "tensorboard"])
