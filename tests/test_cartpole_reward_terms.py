@@ -49,6 +49,15 @@ def test_reward_factors_multiply_to_dmc_reward(task):
         )
 
 
+def test_each_factor_reads_its_own_quantity():
+    # cart at x = 2 (the margin), pole upright, at rest, pole turning at 5 rad/s (the margin),
+    # full control: DMC's tolerances give 0.1 at their margins, 0 for the quadratic control one
+    factors = reward_factors(torch.tensor([[2.0, 1.0, 0.0, 0.0, 5.0]]), torch.tensor([[1.0]]))
+    values = {name: value.item() for name, value in factors.items()}
+    expected = {"upright": 1.0, "centered": 0.55, "small_control": 0.8, "small_velocity": 0.55}
+    assert values == pytest.approx(expected, rel=1e-5)
+
+
 def test_falls_count_the_pole_passing_below_horizontal_within_an_episode():
     # episode 1 falls once and is swung back up; episode 2 starts hanging (no fall at its start,
     # though the step before it was upright) and swings up; a masked-out step falls but is padding
