@@ -4,7 +4,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from benchmarks.feedback_gradients import S1_TERMS, feedback_loss, gradient_norms
+from benchmarks.feedback_gradients import feedback_loss, gradient_norms
 from benchmarks.linn_on_replay import SETTINGS, train_linn
 from tests.test_loss import make_batch
 from torchrl_dmwm import DMWMAgent
@@ -22,7 +22,7 @@ CONFIG = OmegaConf.create(
 def agent():
     torch.manual_seed(0)
     sizes = dict(belief_dim=16, state_dim=4, hidden_dim=16, embedding_dim=16)
-    linn = dict(logic_dim=8, embed_hidden=16, op_hidden=8, depth=2)
+    linn = dict(logic_dim=8, embed_hidden=16, op_hidden=8, depth=2, kappa=5.0)
     return DMWMAgent((5,), [-1.0, -1.0], [1.0, 1.0], world_model=sizes, linn=linn)
 
 
@@ -46,7 +46,9 @@ def test_norms_are_those_of_each_terms_own_backward(agent):
     assert loss.feedback_posterior_weight == loss.feedback_imagination_weight == 1.0
     torch.manual_seed(1)
     stats = gradient_norms(loss, batch.clone())
-    s1, losses = manual_gradient(agent, batch, S1_TERMS)
+    # System 1's own terms (Eq. 3): the KL pair, reconstruction and reward
+    s1_terms = ("loss_model_dyn", "loss_model_rep", "loss_model_reco", "loss_model_reward")
+    s1, losses = manual_gradient(agent, batch, s1_terms)
     assert stats["s1_norm"] == pytest.approx(s1.norm().item(), rel=1e-5)
     for term in ("loss_feedback_posterior", "loss_feedback_imagination"):
         grad, _ = manual_gradient(agent, batch, (term,))
@@ -55,11 +57,10 @@ def test_norms_are_those_of_each_terms_own_backward(agent):
         cosine = torch.nn.functional.cosine_similarity(grad, s1, dim=0).item()
         assert stats[f"{term}_cosine"] == pytest.approx(cosine, abs=1e-5)
         assert stats[f"{term}_loss"] == pytest.approx(losses[term].item(), rel=1e-6)
-    ceiling = torch.sigmoid(torch.tensor(1.0)).item()
+    ceiling = torch.sigmoid(torch.tensor(5.0)).item()  # sigmoid(kappa): LINN's own kappa
     assert stats["ceiling"] == pytest.approx(ceiling)
-    assert stats["consistency_posterior"] == pytest.approx(
-        losses["consistency_posterior"].item(), rel=1e-6
-    )
+    for name in ("consistency_posterior", "consistency_imagination"):
+        assert stats[name] == pytest.approx(losses[name].item(), rel=1e-6), name
 
 
 def test_no_gradient_is_kept_on_the_parameters(agent):
