@@ -47,6 +47,37 @@ def test_only_the_actor_and_value_train_and_the_run_is_left_alone(tiny_run_dir):
     assert digest(tiny_run_dir) == before
 
 
+def test_a_runs_slow_value_goes_on_from_its_checkpoint(tiny_run_dir, tmp_path, monkeypatch):
+    import shutil
+
+    import benchmarks.actor_on_frozen_model as frozen
+    from torchrl_dmwm.objectives import make_slow_value
+
+    run_dir = tmp_path / "run"
+    shutil.copytree(tiny_run_dir, run_dir)
+    checkpoint = checkpoint_of(run_dir)
+    checkpoint["config"]["actor_critic"]["slow_value_decay"] = 0.9
+    slow = make_slow_value(DMWMAgent.from_checkpoint(checkpoint["agent"]).value, decay=0.9)
+    for _ in range(2):
+        slow.update_parameters(slow.module)
+    with torch.no_grad():  # a slow value apart from the value, as a run's trails it
+        for param in slow.module.parameters():
+            param.add_(0.5)
+    checkpoint["slow_value"] = slow.state_dict()
+    torch.save(checkpoint, run_dir / "checkpoints" / "last.pt")
+    used, slow_value_of = [], frozen.slow_value_of
+    monkeypatch.setattr(
+        frozen, "slow_value_of", lambda losses: used.append(slow_value_of(losses)) or used[-1]
+    )
+    agent, _ = train_on_frozen_model(run_dir, updates=1, eval_every=1, episodes=1)
+    (trained,) = used
+    assert int(trained.n_averaged) == 3  # the run's 2 averages, then this update's
+    for after, before, value in zip(
+        trained.module.parameters(), slow.module.parameters(), agent.value.parameters(), strict=True
+    ):
+        torch.testing.assert_close(after, 0.9 * before + 0.1 * value)
+
+
 def test_set_changes_the_learning_rate_of_the_loaded_optimizer(tiny_run_dir):
     checkpoint = checkpoint_of(tiny_run_dir)
     cfg = run_config(checkpoint, ["actor_critic.actor_lr=0.5", "imagination_horizon=3"])
