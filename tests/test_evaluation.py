@@ -286,6 +286,10 @@ class TestMetrics:
         torch.testing.assert_close(a, b)
         sampled = filter_posterior(agent.world_model, episodes, sample=True)
         assert sampled["next", "features"].shape == a.shape
+        state_dim = agent.world_model.state_dim  # features = cat(belief, state): z is drawn
+        assert not torch.allclose(
+            sampled["next", "features"][..., -state_dim:], a[..., -state_dim:]
+        )
         # [..., T] episodes: a [1, 3, T] batch filters as the [3, T] one
         grid = filter_posterior(agent.world_model, episodes.unsqueeze(0))["next", "features"]
         torch.testing.assert_close(grid[0], a)
