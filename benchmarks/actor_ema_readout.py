@@ -26,6 +26,7 @@ Only fresh runs: the EMAs live in this process, so ``resume=`` is refused.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import json
 import os
@@ -122,9 +123,10 @@ def main() -> None:
 
     @hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)
     def run(cfg) -> None:
-        cfg, run_dir, state = dreamer_dmwm.resolve_run(cfg)
-        ActorEMAReadout(args.decays, Path(run_dir)).install()
-        print(json.dumps(dreamer_dmwm.train(cfg, run_dir, state)))
+        with contextlib.ExitStack() as held:  # the run dir held while training, as the script
+            cfg, run_dir, state = dreamer_dmwm.resolve_run(cfg, held)
+            ActorEMAReadout(args.decays, Path(run_dir)).install()
+            print(json.dumps(dreamer_dmwm.train(cfg, run_dir, state)))
 
     sys.argv = [sys.argv[0], *overrides]
     run()
